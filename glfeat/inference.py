@@ -1,0 +1,227 @@
+"""Inference steps, each one small function: validate -> resize -> pad -> network -> detect -> describe -> map back.
+
+Two ways to get the same keypoints and descriptors:
+
+* the dense path (:func:`dense_maps_and_scores`): the network's ``forward`` builds the full 129-channel map, as in
+  training; kept as the reference.
+* the fast path (:func:`fast_scores` + :func:`fast_descriptors`): the fusion 1x1 conv is linear and commutes with
+  bilinear upsampling, so the head is applied to every level at that level's own resolution. Only the score channel
+  is computed densely; the 128 descriptor channels only at the keypoints, by interpolating each level exactly as
+  ``align_corners=True`` upsampling followed by bilinear sampling would.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .config import ExtractConfig
+from .network import STRIDE, GLFeatNet
+
+
+def image_to_tensor(image) -> torch.Tensor:
+    """Validate one image and convert it to a (3, H, W) float32 tensor in [0, 1] on the host or its own device.
+
+    Accepted: an H x W x 3 RGB or H x W grayscale numpy array (uint8, or float in [0, 1]), an H x W x 1 array, or a
+    torch tensor shaped (3, H, W), (1, H, W), (H, W) or (1, 3, H, W) (uint8, or float in [0, 1]).
+
+    Raises:
+        TypeError: not an array or tensor.
+        ValueError: wrong shape, channel count, dtype, empty image or non-finite / out-of-range values.
+    """
+    if isinstance(image, np.ndarray):
+        arr = image
+        if arr.ndim == 3 and arr.shape[2] == 1:
+            arr = arr[:, :, 0]
+        if arr.ndim == 2:
+            arr = arr[:, :, None]
+        elif arr.ndim != 3 or arr.shape[2] != 3:
+            raise ValueError(
+                f"image array must be H x W x 3 (RGB), H x W x 1 or H x W (grayscale), got shape {image.shape}"
+            )
+        t = torch.from_numpy(np.ascontiguousarray(arr)).permute(2, 0, 1)
+    elif isinstance(image, torch.Tensor):
+        t = image.detach()
+        if t.ndim == 4 and t.shape[0] == 1:
+            t = t[0]
+        if t.ndim == 2:
+            t = t[None]
+        if t.ndim != 3 or t.shape[0] not in (1, 3):
+            raise ValueError(
+                f"image tensor must be (3, H, W), (1, H, W), (H, W) or (1, 3, H, W), got shape {tuple(image.shape)}"
+            )
+    else:
+        raise TypeError(f"image must be a numpy array or a torch tensor, got {type(image).__name__}")
+
+    if t.shape[1] == 0 or t.shape[2] == 0:
+        raise ValueError(f"image is empty: {t.shape[1]} x {t.shape[2]} pixels")
+    if t.dtype == torch.uint8:
+        t = t.float() / 255.0
+    elif t.dtype.is_floating_point:
+        t = t.float()
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError("image contains NaN or infinite values")
+        lo, hi = float(t.min()), float(t.max())
+        if lo < 0.0 or hi > 1.0:
+            raise ValueError(f"float images must lie in [0, 1], got values in [{lo:.4g}, {hi:.4g}]; pass uint8 pixels")
+    else:
+        raise ValueError(f"image dtype must be uint8 or floating point in [0, 1], got {t.dtype}")
+    if t.shape[0] == 1:
+        t = t.expand(3, -1, -1)
+    return t.contiguous()
+
+
+def resize_long_edge(image: torch.Tensor, long_edge: int | None) -> tuple[torch.Tensor, tuple[float, float]]:
+    """Resize a (3, H, W) image so that max(H, W) == long_edge (antialiased bilinear).
+
+    Returns:
+        the resized image and the scale ``(sx, sy)`` from resized pixels to original pixels.
+    """
+    h, w = image.shape[-2:]
+    if long_edge is None or max(h, w) == long_edge:
+        return image, (1.0, 1.0)
+    s = long_edge / max(h, w)
+    nh, nw = max(1, round(h * s)), max(1, round(w * s))
+    out = F.interpolate(image[None], size=(nh, nw), mode="bilinear", align_corners=False, antialias=True)[0]
+    return out.clamp_(0.0, 1.0), (w / nw, h / nh)
+
+
+def padded_size(height: int, width: int) -> tuple[int, int]:
+    """The network input size for an image: each side rounded up to a multiple of 32."""
+    return math.ceil(height / STRIDE) * STRIDE, math.ceil(width / STRIDE) * STRIDE
+
+
+def pad_batch(images: list[torch.Tensor]) -> torch.Tensor:
+    """Zero-pad (bottom, right) equally sized (3, H, W) images to a multiple of 32 and stack them."""
+    h, w = images[0].shape[-2:]
+    ph, pw = padded_size(h, w)
+    return torch.stack([F.pad(im, (0, pw - w, 0, ph - h)) for im in images])
+
+
+def fast_scores(net: GLFeatNet, levels: list[torch.Tensor]) -> torch.Tensor:
+    """Score map (B, H, W) after the sigmoid, from the head's score row applied at each level's own resolution."""
+    size = levels[0].shape[-2:]
+    logit = None
+    for level, weight in zip(levels, net.head_weights(), strict=True):
+        s = F.conv2d(level, weight[-1:, :, None, None].to(level.dtype)).float()
+        if s.shape[-2:] != size:
+            s = F.interpolate(s, size=size, mode="bilinear", align_corners=True)
+        logit = s if logit is None else logit + s
+    return torch.sigmoid(logit[:, 0])
+
+
+def _bilinear(feat: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+    """Bilinear values of feat (C, h, w) at continuous pixel positions xy (N, 2) inside it: (N, C)."""
+    h, w = feat.shape[-2:]
+    grid = torch.stack([xy[:, 0] * (2.0 / max(w - 1, 1)) - 1.0, xy[:, 1] * (2.0 / max(h - 1, 1)) - 1.0], dim=-1)
+    out = F.grid_sample(feat[None].float(), grid[None, None].float(), mode="bilinear", align_corners=True)
+    return out[0, :, 0].t()
+
+
+def fast_descriptors(net: GLFeatNet, levels: list[torch.Tensor], index: int, keypoints: torch.Tensor) -> torch.Tensor:
+    """Descriptors at keypoints of image ``index``, equal to bilinear sampling of the dense raw map, L2-normalised.
+
+    The dense map at an integer pixel p is ``sum_l W_l up_l(level_l)(p)``, where ``up_l`` (bilinear,
+    ``align_corners=True``) reads level l at ``p * (h_l - 1) / (H - 1)``. Sampling it bilinearly at a sub-pixel
+    keypoint mixes its four integer neighbours; everything is linear, so each level is mixed first (32 channels) and
+    projected once.
+
+    Args:
+        keypoints: (N, 2) float (x, y) in network-input pixels.
+
+    Returns:
+        (N, D) float32 unit vectors.
+    """
+    full_h, full_w = levels[0].shape[-2:]
+    if keypoints.shape[0] == 0:
+        return keypoints.new_zeros((0, net.config.descriptor_dim), dtype=torch.float32)
+    xy = keypoints.float()
+    x0 = xy[:, 0].floor().clamp(0, full_w - 1)
+    y0 = xy[:, 1].floor().clamp(0, full_h - 1)
+    fx, fy = xy[:, 0] - x0, xy[:, 1] - y0
+    x1 = (x0 + 1).clamp(max=full_w - 1)
+    y1 = (y0 + 1).clamp(max=full_h - 1)
+    corners = [(x0, y0, (1 - fx) * (1 - fy)), (x1, y0, fx * (1 - fy)), (x0, y1, (1 - fx) * fy), (x1, y1, fx * fy)]
+    weights = net.head_weights()
+    desc = None
+    for li, (level, weight) in enumerate(zip(levels, weights, strict=True)):
+        feat = level[index]
+        if li == 0:
+            mixed = _bilinear(feat, xy)
+        else:
+            h, w = feat.shape[-2:]
+            sx = (w - 1) / (full_w - 1) if full_w > 1 else 0.0
+            sy = (h - 1) / (full_h - 1) if full_h > 1 else 0.0
+            mixed = sum(
+                _bilinear(feat, torch.stack([cx * sx, cy * sy], dim=-1)) * cw[:, None] for cx, cy, cw in corners
+            )
+        part = mixed @ weight[:-1].float().t()
+        desc = part if desc is None else desc + part
+    return F.normalize(desc, dim=-1)
+
+
+def dense_descriptors(raw: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor:
+    """Bilinear samples of a dense raw descriptor map (D, H, W) at keypoints (N, 2), L2-normalised: (N, D)."""
+    if keypoints.shape[0] == 0:
+        return raw.new_zeros((0, raw.shape[0]), dtype=torch.float32)
+    return F.normalize(_bilinear(raw, keypoints), dim=-1)
+
+
+def detect(scores: torch.Tensor, config: ExtractConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Keypoints of one score map: NMS, border removal, threshold, top-k, optional sub-pixel refinement.
+
+    Args:
+        scores: (H, W) score map in [0, 1] of the (unpadded) image.
+
+    Returns:
+        keypoints (N, 2) float32 (x, y) in pixels of that map, and their scores (N,), best first.
+    """
+    h, w = scores.shape
+    r = config.nms_radius
+    s = scores.float()
+    if r > 0:
+        peaks = s == F.max_pool2d(s[None, None], 2 * r + 1, stride=1, padding=r)[0, 0]
+    else:
+        peaks = torch.ones_like(s, dtype=torch.bool)
+    peaks &= s > config.detection_threshold
+    b = config.remove_borders
+    if b > 0:
+        peaks[:b] = False
+        peaks[-b:] = False
+        peaks[:, :b] = False
+        peaks[:, -b:] = False
+    ys, xs = torch.nonzero(peaks, as_tuple=True)
+    vals = s[ys, xs]
+    if config.max_keypoints is not None and vals.numel() > config.max_keypoints:
+        vals, order = torch.topk(vals, config.max_keypoints)
+    else:
+        vals, order = torch.sort(vals, descending=True)
+    ys, xs = ys[order], xs[order]
+    kp = torch.stack([xs, ys], dim=-1).float()
+    if config.subpixel and r > 0 and kp.shape[0] > 0:
+        kp = kp + _soft_argmax_offsets(s, xs, ys, r, config.subpixel_temperature)
+        kp[:, 0].clamp_(0, w - 1)
+        kp[:, 1].clamp_(0, h - 1)
+    return kp, vals
+
+
+def _soft_argmax_offsets(s: torch.Tensor, xs: torch.Tensor, ys: torch.Tensor, r: int, t: float) -> torch.Tensor:
+    """Soft-argmax (temperature t) of the scores in each peak's (2r+1)^2 window, as an (x, y) offset (N, 2)."""
+    padded = F.pad(s, (r, r, r, r))
+    d = torch.arange(-r, r + 1, device=s.device)
+    dy, dx = torch.meshgrid(d, d, indexing="ij")
+    dx, dy = dx.reshape(-1), dy.reshape(-1)
+    patch = padded[(ys[:, None] + r + dy[None]), (xs[:, None] + r + dx[None])]  # (N, K)
+    weight = torch.softmax((patch - patch.max(dim=1, keepdim=True).values) / t, dim=1)
+    return torch.stack([(weight * dx[None]).sum(1), (weight * dy[None]).sum(1)], dim=-1)
+
+
+def map_to_original(keypoints: torch.Tensor, scale: tuple[float, float]) -> torch.Tensor:
+    """Keypoints in resized pixels -> original pixels, pixel centres at integers: ``(kp + 0.5) * s - 0.5``."""
+    if scale == (1.0, 1.0):
+        return keypoints
+    s = keypoints.new_tensor(scale)
+    return (keypoints + 0.5) * s - 0.5

@@ -1,0 +1,218 @@
+"""``GLFeat``: the network plus keypoint extraction, and loading of the shipped weights."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import importlib.resources
+import re
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from . import inference as inf
+from .config import ExtractConfig, GLFeatConfig
+from .features import Features
+from .network import DenseMaps, GLFeatNet
+
+#: Names accepted by ``GLFeat.from_pretrained(weights=...)``, each a file shipped in ``glfeat/weights/``.
+SHIPPED_WEIGHTS = {"default": "glfeat.pth"}
+CHECKPOINT_FORMAT = "glfeat-checkpoint-v1"
+
+
+class WeightsNotFoundError(FileNotFoundError):
+    """The requested weights are not shipped with this package (and the name is not a file)."""
+
+
+def _alike_key_map(net: GLFeatNet) -> dict[str, str]:
+    """ALIKE-N checkpoint key -> GLFeat key, written out once so that a renamed layer fails loudly."""
+    pattern = re.compile(r"^(block[1-4]\.(conv[12]|bn[12]|downsample)|conv[1-4]|convhead2)\.")
+    keys = [k for k in net.state_dict() if not k.startswith("gem.")]
+    unexpected = [k for k in keys if not pattern.match(k)]
+    if unexpected:
+        raise RuntimeError(f"GLFeat layers without an ALIKE-N counterpart: {unexpected}")
+    return {k: k for k in keys}  # ALIKE-N's names are kept verbatim for the FEM and FFM
+
+
+class GLFeat(GLFeatNet):
+    """The GLFeat local feature.
+
+    ``GLFeat(config)`` builds a randomly initialised model and does no I/O; :meth:`from_pretrained` loads the weights
+    shipped in the package. ``forward`` returns the dense maps (training); :meth:`extract` and :meth:`extract_batch`
+    return keypoints and descriptors by the fast path.
+    """
+
+    def __init__(self, config: GLFeatConfig | None = None) -> None:
+        super().__init__(config)
+        self.eval()
+        self.weights_name = "random"
+
+    # ------------------------------------------------------------------ loading
+    @classmethod
+    def from_pretrained(cls, weights: str | Path = "default", device: str | torch.device | None = None) -> GLFeat:
+        """Load shipped or local weights strictly.
+
+        Args:
+            weights: a name in ``SHIPPED_WEIGHTS`` or the path of a GLFeat checkpoint (``glfeat.training`` writes
+                them) or of an ALIKE-N state dict (loaded with GEM off).
+            device: defaults to CUDA when available, else CPU.
+
+        Raises:
+            WeightsNotFoundError: unknown name or missing file.
+            RuntimeError: the checkpoint does not match the architecture (strict loading).
+        """
+        path = _resolve_weights(weights)
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        if isinstance(ckpt, dict) and ckpt.get("format") == CHECKPOINT_FORMAT:
+            model = cls(GLFeatConfig(**{**ckpt["config"], "channels": tuple(ckpt["config"]["channels"])}))
+            model.load_state_dict(ckpt["state_dict"], strict=True)
+            model.weights_name = str(ckpt.get("name", Path(path).stem))
+        elif isinstance(ckpt, dict) and "convhead2.weight" in ckpt:
+            model = cls.from_alike_state_dict(ckpt)
+        else:
+            raise RuntimeError(f"{path} is neither a GLFeat checkpoint ({CHECKPOINT_FORMAT}) nor an ALIKE-N state dict")
+        device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+        return model.to(device).eval()
+
+    @classmethod
+    def from_alike_state_dict(cls, state_dict: dict[str, torch.Tensor], gem: bool = False) -> GLFeat:
+        """GLFeat with ALIKE-N's encoder and fusion layers. With ``gem=True`` the GEM keeps its initialisation."""
+        model = cls(GLFeatConfig(gem=gem))
+        mapping = _alike_key_map(model)
+        missing = sorted(set(mapping) - set(state_dict))
+        extra = sorted(set(state_dict) - set(mapping))
+        if missing or extra:
+            raise RuntimeError(f"not an ALIKE-N state dict: missing {missing[:5]}, unexpected {extra[:5]}")
+        own = model.state_dict()
+        own.update({ours: state_dict[theirs] for theirs, ours in mapping.items()})
+        model.load_state_dict(own, strict=True)
+        model.weights_name = "alike-n" if not gem else "alike-n+gem-init"
+        return model
+
+    def checkpoint(self, name: str, **meta) -> dict:
+        """A self-describing checkpoint dict for :meth:`from_pretrained` (save it with ``torch.save``)."""
+        config = dataclasses.asdict(self.config)
+        return {"format": CHECKPOINT_FORMAT, "name": name, "config": config, "state_dict": self.state_dict(), **meta}
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    # --------------------------------------------------------------- extraction
+    def extract(self, image, max_keypoints: int | None = 5000, config: ExtractConfig | None = None, **options):
+        """Keypoints and descriptors of one image by the fast path.
+
+        Args:
+            image: H x W x 3 uint8 RGB or H x W grayscale numpy array, or a torch tensor (see
+                :func:`glfeat.inference.image_to_tensor`).
+            max_keypoints: at most this many keypoints, best first; ``None`` for all NMS peaks.
+            config: an :class:`ExtractConfig` (e.g. a preset); ``max_keypoints`` and ``options`` override it.
+            **options: any other :class:`ExtractConfig` field (``detection_threshold``, ``nms_radius``, ``resize``,
+                ``precision``, ...).
+
+        Returns:
+            :class:`Features` with torch tensors on the model's device.
+        """
+        return self.extract_batch([image], max_keypoints=max_keypoints, config=config, **options)[0]
+
+    def extract_batch(
+        self,
+        images: Sequence,
+        max_keypoints: int | None = 5000,
+        config: ExtractConfig | None = None,
+        batch_size: int = 8,
+        **options,
+    ) -> list[Features]:
+        """:meth:`extract` for several images of any sizes; each result equals ``extract`` of that image alone.
+
+        Images whose network input (after resize and padding to a multiple of 32) has the same size run through the
+        network together, at most ``batch_size`` at a time.
+        """
+        cfg = _merge_config(config, max_keypoints, options)
+        if isinstance(images, torch.Tensor) and images.ndim == 4:
+            images = list(images)
+        prepared = [self._prepare(im, cfg) for im in images]
+        results: list[Features | None] = [None] * len(prepared)
+        groups: dict[tuple[int, int], list[int]] = {}
+        for i, (tensor, _, _) in enumerate(prepared):
+            groups.setdefault(tuple(tensor.shape[-2:]), []).append(i)
+        for idx in groups.values():
+            for start in range(0, len(idx), batch_size):
+                chunk = idx[start : start + batch_size]
+                outs = self._run_fast([prepared[i][0] for i in chunk], cfg)
+                for i, (kp, sc, desc) in zip(chunk, outs, strict=True):
+                    _, scale, size = prepared[i]
+                    results[i] = Features(inf.map_to_original(kp, scale), sc, desc, size)
+        return results  # type: ignore[return-value]
+
+    def extract_dense(self, image, max_keypoints: int | None = 5000, config: ExtractConfig | None = None, **options):
+        """The reference path: the full dense 129-channel map, as in training. Same result as :meth:`extract`."""
+        cfg = _merge_config(config, max_keypoints, options)
+        tensor, scale, size = self._prepare(image, cfg)
+        h, w = tensor.shape[-2:]
+        with torch.inference_mode(), self._autocast(cfg.precision):
+            maps: DenseMaps = self(inf.pad_batch([tensor]).contiguous(memory_format=torch.channels_last))
+        scores = torch.sigmoid(maps.logits[0, 0].float())[:h, :w]
+        kp, sc = inf.detect(scores, cfg)
+        desc = inf.dense_descriptors(maps.descriptors[0].float(), kp)
+        return Features(inf.map_to_original(kp, scale), sc, desc, size)
+
+    def _prepare(self, image, cfg: ExtractConfig) -> tuple[torch.Tensor, tuple[float, float], tuple[int, int]]:
+        tensor = inf.image_to_tensor(image).to(self.device)
+        size = (int(tensor.shape[2]), int(tensor.shape[1]))
+        tensor, scale = inf.resize_long_edge(tensor, cfg.resize)
+        return tensor, scale, size
+
+    def _run_fast(self, tensors: list[torch.Tensor], cfg: ExtractConfig):
+        h, w = tensors[0].shape[-2:]
+        with torch.inference_mode():
+            with self._autocast(cfg.precision):
+                # channels_last halves the encoder's time on CPU (oneDNN) and is neutral on CUDA
+                levels = self.levels(inf.pad_batch(tensors).contiguous(memory_format=torch.channels_last))
+            scores = inf.fast_scores(self, levels)[:, :h, :w]
+            out = []
+            for b in range(len(tensors)):
+                kp, sc = inf.detect(scores[b], cfg)
+                out.append((kp, sc, inf.fast_descriptors(self, levels, b, kp)))
+        return out
+
+    def _autocast(self, precision: str):
+        device_type = self.device.type
+        if precision == "float32":
+            return contextlib.nullcontext()
+        if precision == "float16" and device_type != "cuda":
+            raise ValueError("precision float16 needs a CUDA device; use bfloat16 on CPU")
+        dtype = torch.float16 if precision == "float16" else torch.bfloat16
+        return torch.autocast(device_type=device_type, dtype=dtype)
+
+
+def _merge_config(config: ExtractConfig | None, max_keypoints, options: dict) -> ExtractConfig:
+    cfg = config or ExtractConfig()
+    if not isinstance(cfg, ExtractConfig):
+        raise TypeError(f"config must be an ExtractConfig, got {type(cfg).__name__}")
+    valid = {f.name for f in dataclasses.fields(ExtractConfig)}
+    unknown = sorted(set(options) - valid)
+    if unknown:
+        raise TypeError(f"unknown extraction options {unknown}; valid: {sorted(valid)}")
+    changes = dict(options)
+    if config is None or max_keypoints != 5000:
+        changes["max_keypoints"] = max_keypoints
+    return dataclasses.replace(cfg, **changes) if changes else cfg
+
+
+def _resolve_weights(weights: str | Path) -> Path:
+    if isinstance(weights, str) and weights in SHIPPED_WEIGHTS:
+        resource = importlib.resources.files("glfeat") / "weights" / SHIPPED_WEIGHTS[weights]
+        if not resource.is_file():
+            raise WeightsNotFoundError(
+                f"the weights {weights!r} ({SHIPPED_WEIGHTS[weights]}) are not shipped in this build of glfeat; "
+                "train them with `python -m glfeat.training` or pass the path of a checkpoint"
+            )
+        return Path(str(resource))
+    path = Path(weights)
+    if not path.is_file():
+        raise WeightsNotFoundError(
+            f"no weights named {str(weights)!r}: choose {sorted(SHIPPED_WEIGHTS)} or a file path"
+        )
+    return path
