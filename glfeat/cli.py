@@ -1,0 +1,110 @@
+"""The ``glfeat`` command: ``extract``, ``serve``, ``eval``, ``train``, ``info``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _extract(args: argparse.Namespace) -> int:
+    import cv2
+    import numpy as np
+    import torch
+
+    from . import GLFeat, preset
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    model = GLFeat.from_pretrained(args.weights, device=args.device)
+    config = preset(args.preset)
+    options = {"max_keypoints": None if args.max_keypoints < 0 else args.max_keypoints}
+    if args.resize:
+        options["resize"] = args.resize
+    for path in args.images:
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            print(f"error: cannot read an image from {path}", file=sys.stderr)
+            return 2
+        feats = model.extract(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), config=config, **options).numpy()
+        summary = {"image": str(path), "size": feats.image_size, "keypoints": len(feats), "weights": model.weights_name}
+        if args.out:
+            out = Path(args.out)
+            target = out / (Path(path).stem + ".npz") if len(args.images) > 1 or out.is_dir() else out
+            target.parent.mkdir(parents=True, exist_ok=True)
+            np.savez(
+                target,
+                keypoints=feats.keypoints,
+                scores=feats.scores,
+                descriptors=feats.descriptors,
+                image_size=np.array(feats.image_size),
+            )
+            summary["out"] = str(target)
+        print(json.dumps(summary))
+    return 0
+
+
+def _info(args: argparse.Namespace) -> int:
+    from . import GLFeat, __version__, count_parameters
+
+    model = GLFeat.from_pretrained(args.weights, device=args.device)
+    print(
+        json.dumps(
+            {
+                "version": __version__,
+                "weights": model.weights_name,
+                "device": str(model.device),
+                "parameters": count_parameters(model),
+                "gem": model.config.gem,
+            }
+        )
+    )
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # sub-programs with their own parsers
+    if argv and argv[0] == "serve":
+        from service.cli import main as serve_main
+
+        return serve_main(argv[1:]) or 0
+    if argv and argv[0] == "eval":
+        from .evaluation.__main__ import main as eval_main
+
+        return eval_main(argv[1:]) or 0
+    if argv and argv[0] == "train":
+        from .training.__main__ import main as train_main
+
+        return train_main(argv[1:]) or 0
+
+    from .config import PRESETS
+
+    ap = argparse.ArgumentParser(prog="glfeat", description="GLFeat local features")
+    sub = ap.add_subparsers(dest="command", required=True)
+    ex = sub.add_parser("extract", help="keypoints and descriptors of images (JSON summary per image, optional .npz)")
+    ex.add_argument("images", nargs="+", type=Path)
+    ex.add_argument("--out", help="an .npz file (one image) or a folder")
+    ex.add_argument("--max-keypoints", type=int, default=5000, help="-1 for all NMS peaks")
+    ex.add_argument("--preset", default="glfeat-n5000", choices=sorted(PRESETS))
+    ex.add_argument("--resize", type=int, help="long edge in pixels before the network")
+    for p in (ex, sub.add_parser("info", help="the loaded model")):
+        p.add_argument("--weights", default="default", help="shipped name or checkpoint path")
+        p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
+        p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    sub.add_parser("serve", help="run the HTTP service (see `glfeat serve --help`)")
+    sub.add_parser("eval", help="HPatches / pose evaluation (see `glfeat eval --help`)")
+    sub.add_parser("train", help="train with the paper's scheme (see `glfeat train --help`)")
+    args = ap.parse_args(argv)
+    from .model import WeightsNotFoundError
+
+    try:
+        return {"extract": _extract, "info": _info}[args.command](args)
+    except WeightsNotFoundError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
