@@ -5,7 +5,6 @@ import pytest
 import torch
 
 import glfeat
-from glfeat import inference as inf
 
 
 def _ulp_tolerance(a: np.ndarray) -> np.ndarray:
