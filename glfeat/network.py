@@ -36,6 +36,18 @@ class DenseMaps(NamedTuple):
     logits: torch.Tensor
 
 
+def conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d, x: torch.Tensor) -> torch.Tensor:
+    """``bn(conv(x))``; in eval mode BatchNorm is folded into the convolution (one pass over the map, not two)."""
+    if bn.training:
+        return bn(conv(x))
+    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+    weight = conv.weight * scale[:, None, None, None]
+    bias = bn.bias - bn.running_mean * scale
+    if conv.bias is not None:
+        bias = bias + conv.bias * scale
+    return F.conv2d(x, weight, bias, conv.stride, conv.padding)
+
+
 class ConvBlock(nn.Module):
     """conv3x3 -> BN -> ReLU -> conv3x3 -> BN -> ReLU (FEM's first block, full resolution)."""
 
@@ -47,8 +59,8 @@ class ConvBlock(nn.Module):
         self.bn2 = nn.BatchNorm2d(cout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = F.relu(self.bn1(self.conv1(x)))
-        return F.relu(self.bn2(self.conv2(x)))
+        x = F.relu(conv_bn(self.conv1, self.bn1, x))
+        return F.relu(conv_bn(self.conv2, self.bn2, x))
 
 
 class ResBlock(nn.Module):
@@ -63,8 +75,8 @@ class ResBlock(nn.Module):
         self.downsample = nn.Conv2d(cin, cout, 1, bias=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        out = F.relu(self.bn1(self.conv1(x)))
-        out = self.bn2(self.conv2(out))
+        out = F.relu(conv_bn(self.conv1, self.bn1, x))
+        out = conv_bn(self.conv2, self.bn2, out)
         return F.relu(out + self.downsample(x))
 
 
