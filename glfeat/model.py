@@ -21,6 +21,16 @@ SHIPPED_WEIGHTS = {"default": "glfeat.pth"}
 CHECKPOINT_FORMAT = "glfeat-checkpoint-v1"
 
 
+class _Default(int):
+    """``max_keypoints`` left at its default: 5000, or the value of an explicitly passed ``config``."""
+
+    def __repr__(self) -> str:
+        return "5000"
+
+
+DEFAULT_MAX_KEYPOINTS = _Default(5000)
+
+
 class WeightsNotFoundError(FileNotFoundError):
     """The requested weights are not shipped with this package (and the name is not a file)."""
 
@@ -100,7 +110,9 @@ class GLFeat(GLFeatNet):
         return next(self.parameters()).device
 
     # --------------------------------------------------------------- extraction
-    def extract(self, image, max_keypoints: int | None = 5000, config: ExtractConfig | None = None, **options):
+    def extract(
+        self, image, max_keypoints: int | None = DEFAULT_MAX_KEYPOINTS, config: ExtractConfig | None = None, **options
+    ):
         """Keypoints and descriptors of one image by the fast path.
 
         Args:
@@ -119,7 +131,7 @@ class GLFeat(GLFeatNet):
     def extract_batch(
         self,
         images: Sequence,
-        max_keypoints: int | None = 5000,
+        max_keypoints: int | None = DEFAULT_MAX_KEYPOINTS,
         config: ExtractConfig | None = None,
         batch_size: int = 8,
         **options,
@@ -146,7 +158,9 @@ class GLFeat(GLFeatNet):
                     results[i] = Features(inf.map_to_original(kp, scale), sc, desc, size)
         return results  # type: ignore[return-value]
 
-    def extract_dense(self, image, max_keypoints: int | None = 5000, config: ExtractConfig | None = None, **options):
+    def extract_dense(
+        self, image, max_keypoints: int | None = DEFAULT_MAX_KEYPOINTS, config: ExtractConfig | None = None, **options
+    ):
         """The reference path: the full dense 129-channel map, as in training. Same result as :meth:`extract`."""
         cfg = _merge_config(config, max_keypoints, options)
         tensor, scale, size = self._prepare(image, cfg)
@@ -196,8 +210,8 @@ def _merge_config(config: ExtractConfig | None, max_keypoints, options: dict) ->
     if unknown:
         raise TypeError(f"unknown extraction options {unknown}; valid: {sorted(valid)}")
     changes = dict(options)
-    if config is None or max_keypoints != 5000:
-        changes["max_keypoints"] = max_keypoints
+    if config is None or max_keypoints is not DEFAULT_MAX_KEYPOINTS:
+        changes["max_keypoints"] = None if max_keypoints is None else int(max_keypoints)
     return dataclasses.replace(cfg, **changes) if changes else cfg
 
 

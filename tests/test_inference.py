@@ -223,3 +223,10 @@ def test_default_weights_load_or_fail_clearly():
         return
     model = glfeat.GLFeat.from_pretrained("default", device="cpu")
     assert path.is_file() and model.config.gem and model.weights_name != "random"
+
+
+def test_explicit_max_keypoints_overrides_a_preset(alike_model, photo_small):
+    cfg = glfeat.preset("glfeat-n2048")
+    assert len(alike_model.extract(photo_small, config=cfg)) == 2048
+    assert len(alike_model.extract(photo_small, config=cfg, max_keypoints=3000)) == 3000
+    assert len(alike_model.extract(photo_small, config=cfg, max_keypoints=5000)) > 2048

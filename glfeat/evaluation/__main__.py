@@ -1,0 +1,178 @@
+"""Command line of the benchmarks.
+
+    python -m glfeat.evaluation hpatches --root DIR --methods glfeat,alike-n,sift,orb --weights CKPT \\
+        --threshold 3 --max-keypoints 5000 --json hpatches.json
+    python -m glfeat.evaluation pose --root DIR/posed/strecha --scenes Herz-Jesus-P8 --methods sift,alike-n \\
+        --json pose.json
+
+All methods run in one invocation on the same pairs. The table goes to stdout, ``--json`` gets everything (per pair,
+per sequence / scene, per prefix, overall; infinite errors as ``null``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import sys
+import time
+from pathlib import Path
+
+from ..data import data_root
+from .baselines import METHODS, build_extractors
+from .hpatches import HOMOGRAPHY_METHODS, evaluate_hpatches, format_hpatches_table
+from .pose import ESTIMATORS, evaluate_pose, format_pose_table
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not value > 0 or not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def _names(text: str) -> list[str]:
+    return [n.strip() for n in text.split(",") if n.strip()]
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m glfeat.evaluation", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="benchmark", required=True)
+
+    def common(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument(
+            "--methods",
+            type=_names,
+            default=["glfeat", "alike-n", "sift", "orb"],
+            help=f"comma-separated methods from {sorted(METHODS)} (default: glfeat,alike-n,sift,orb)",
+        )
+        sp.add_argument("--weights", help="GLFeat checkpoint for the 'glfeat' method (default: shipped weights)")
+        sp.add_argument("--max-keypoints", type=_positive_int, default=5000, help="per image (default 5000)")
+        sp.add_argument("--resize", type=_positive_int, help="resize long edge to this many pixels before detection")
+        sp.add_argument("--device", help="torch device of the networks (default: cuda if available, else cpu)")
+        sp.add_argument("--threads", type=_positive_int, help="torch and OpenCV CPU threads")
+        sp.add_argument("--json", type=Path, help="write all results to this JSON file")
+        sp.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+
+    hp = sub.add_parser("hpatches", help="HPatches homography benchmark (Rep, MS, MMA, MHA, NF)")
+    hp.add_argument("--root", type=Path, help="folder of sequences (default: $GLFEAT_DATA/homography)")
+    hp.add_argument("--sequences", type=_names, help="comma-separated sequence names (default: all)")
+    hp.add_argument("--threshold", type=_positive_float, default=3.0, help="pixels for Rep, MS, MMA@t, MHA@t")
+    hp.add_argument("--homography-method", choices=HOMOGRAPHY_METHODS, default="ransac")
+    hp.add_argument("--no-per-sequence", action="store_true", help="table without per-sequence rows")
+    common(hp)
+
+    pp = sub.add_parser("pose", help="relative-pose AUC on posed scenes (Strecha)")
+    pp.add_argument("--root", type=Path, help="folder of scenes (default: $GLFEAT_DATA/posed/strecha)")
+    pp.add_argument("--scenes", type=_names, help="comma-separated scene names (default: all)")
+    pp.add_argument("--max-gap", type=_positive_int, default=3, help="pairs (i, i+d) for d = 1..max-gap (default 3)")
+    pp.add_argument("--ransac-threshold", type=_positive_float, default=1.0, help="pixels (default 1)")
+    pp.add_argument("--estimator", choices=sorted(ESTIMATORS), default="ransac")
+    common(pp)
+    return p
+
+
+def _json_safe(obj):
+    """Replace non-finite floats by None so that the output is strict JSON."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    unknown = [m for m in args.methods if m not in METHODS]
+    if unknown or not args.methods:
+        parser.error(f"unknown methods {unknown}; choose from {sorted(METHODS)}")
+    if len(set(args.methods)) != len(args.methods):
+        parser.error(f"duplicate methods in {args.methods}")
+
+    import cv2
+    import torch
+
+    from ..model import WeightsNotFoundError
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+        cv2.setNumThreads(args.threads)
+
+    try:
+        extractors = build_extractors(
+            args.methods, max_keypoints=args.max_keypoints, weights=args.weights, device=args.device, resize=args.resize
+        )
+    except WeightsNotFoundError as exc:
+        hint = " (pass --weights PATH or leave 'glfeat' out of --methods)" if "glfeat" in args.methods else ""
+        print(f"error: {exc}{hint}", file=sys.stderr)
+        return 2
+
+    start = time.perf_counter()
+    try:
+        if args.benchmark == "hpatches":
+            root = args.root or data_root() / "homography"
+            results = evaluate_hpatches(
+                root,
+                extractors,
+                threshold=args.threshold,
+                max_keypoints=args.max_keypoints,
+                sequences=args.sequences,
+                homography_method=args.homography_method,
+                progress=not args.quiet,
+            )
+            table = format_hpatches_table(results, per_sequence=not args.no_per_sequence)
+        else:
+            root = args.root or data_root() / "posed" / "strecha"
+            results = evaluate_pose(
+                root,
+                args.scenes,
+                extractors,
+                max_keypoints=args.max_keypoints,
+                max_gap=args.max_gap,
+                threshold=args.ransac_threshold,
+                estimator=args.estimator,
+                progress=not args.quiet,
+            )
+            table = format_pose_table(results)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    elapsed = time.perf_counter() - start
+
+    results["settings"].update(
+        methods=args.methods,
+        weights=args.weights,
+        resize=args.resize,
+        device=args.device,
+        threads=args.threads,
+        wall_seconds=elapsed,
+        versions={"python": platform.python_version(), "torch": torch.__version__, "opencv": cv2.__version__},
+    )
+    print(table)
+    print(f"\n{args.benchmark}: {len(args.methods)} methods in {elapsed:.1f} s")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(_json_safe(results), indent=1, allow_nan=False) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
