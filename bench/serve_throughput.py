@@ -1,0 +1,286 @@
+"""Service figures, each ratio against a baseline measured in the same run on the same machine.
+
+1. in-process ``GLFeat.extract_batch`` throughput on decoded 640x480 images (the baseline), with
+   ``batch_size=max_batch_size`` and with ``batch_size=1``;
+2. HTTP throughput of ``python -m service`` (a real uvicorn process on loopback) with 16 concurrent clients sending
+   640x480 JPEGs, batching on; ratio to 1.;
+3. the same load with ``--max-batch-size 1`` (batching off); ratio of 2. to 3.;
+4. p50/p95/p99 latency at 1, 4 and 16 concurrent clients (batching on);
+5. response bytes per image: msgpack float32, msgpack float16 descriptors, JSON.
+
+    .venv/bin/python bench/serve_throughput.py                     # ALIKE-N weights from ../shared/weights if present
+    .venv/bin/python bench/serve_throughput.py --duration 10 --device cuda
+
+Only loopback traffic; every loop is bounded by ``--duration`` seconds and ``--max-requests``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import glfeat  # noqa: E402
+from glfeat.data import data_root, weights_root  # noqa: E402
+
+
+def load_images(count: int, size=(640, 480)) -> list[np.ndarray]:
+    """``count`` real photos (resized to ``size``) from the data folder, else textured synthetic images."""
+    files = sorted((data_root() / "photos").rglob("*.jpg"))[:count]
+    images = []
+    for f in files:
+        bgr = cv2.imread(str(f), cv2.IMREAD_COLOR)
+        if bgr is not None:
+            images.append(cv2.cvtColor(cv2.resize(bgr, size, interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB))
+    rng = np.random.default_rng(0)
+    while len(images) < count:  # no data folder: smooth noise with structure
+        noise = rng.integers(0, 256, (size[1] // 8, size[0] // 8, 3), dtype=np.uint8)
+        images.append(cv2.resize(noise, size, interpolation=cv2.INTER_CUBIC))
+    return images
+
+
+def jpeg(image: np.ndarray, quality: int = 90) -> bytes:
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    assert ok
+    return buf.tobytes()
+
+
+def percentiles(values: list[float]) -> dict[str, float]:
+    a = np.asarray(values) * 1e3
+    return {f"p{q}": float(np.percentile(a, q)) for q in (50, 95, 99)} if len(a) else {}
+
+
+# ------------------------------------------------------------------------------------------------ in-process
+def in_process(model, images, batch_size: int, duration: float, max_images: int) -> tuple[int, float]:
+    """Images done and seconds taken by back-to-back ``extract_batch`` calls for about ``duration`` s."""
+    done, start = 0, time.perf_counter()
+    while time.perf_counter() - start < duration and done < max_images:
+        chunk = [images[(done + i) % len(images)] for i in range(batch_size)]
+        model.extract_batch(chunk, batch_size=batch_size)
+        done += batch_size
+    return done, time.perf_counter() - start
+
+
+# ---------------------------------------------------------------------------------------------------- server
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    """``python -m service`` on a free loopback port, stopped (SIGTERM) on exit."""
+
+    def __init__(self, weights: str | None, device: str, threads: int | None, **flags) -> None:
+        self.url = f"http://127.0.0.1:{free_port()}"
+        cmd = [sys.executable, "-m", "service", "--port", self.url.rsplit(":", 1)[1], "--log-level", "warning",
+               "--device", device]  # fmt: skip
+        cmd += ["--weights", weights] if weights else ["--allow-random-weights"]
+        if threads:
+            cmd += ["--torch-threads", str(threads)]
+        for k, v in flags.items():
+            cmd += [f"--{k.replace('_', '-')}", str(v)]
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+
+    def __enter__(self) -> Server:
+        end = time.monotonic() + 180
+        while time.monotonic() < end:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited with {self.proc.returncode}")
+            try:
+                if httpx.get(self.url + "/readyz", timeout=2).status_code == 200:
+                    return self
+            except httpx.TransportError:
+                pass
+            time.sleep(0.2)
+        raise RuntimeError("server not ready in time")
+
+    def __exit__(self, *exc) -> None:
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(60)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(30)
+
+
+def load(url: str, bodies: list[bytes], clients: int, duration: float, max_requests: int, query: str = "") -> dict:
+    """``clients`` threads posting JPEGs back to back for ``duration`` s: latencies (s), errors, elapsed (s)."""
+    latencies: list[float] = []
+    errors: list[int] = []
+    lock = threading.Lock()
+    stop_at = time.perf_counter() + duration
+    counter = iter(range(max_requests))
+
+    def client(index: int) -> None:
+        with httpx.Client(base_url=url, timeout=120) as http:
+            while time.perf_counter() < stop_at:
+                try:
+                    n = next(counter)
+                except StopIteration:
+                    return
+                t = time.perf_counter()
+                r = http.post("/extract" + query, content=bodies[(n + index) % len(bodies)],
+                              headers={"content-type": "image/jpeg"})  # fmt: skip
+                _ = r.content
+                with lock:
+                    (latencies if r.status_code == 200 else errors).append(
+                        time.perf_counter() - t if r.status_code == 200 else r.status_code
+                    )
+
+    # one request per client first, so connections are open and the server is warm
+    with httpx.Client(base_url=url, timeout=120) as http:
+        http.post("/extract" + query, content=bodies[0], headers={"content-type": "image/jpeg"})
+    start = time.perf_counter()
+    threads = [threading.Thread(target=client, args=(i,)) for i in range(clients)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(duration + 300)
+    return {"latencies": latencies, "errors": errors, "elapsed": time.perf_counter() - start}
+
+
+def summary(runs: list[dict], clients: int) -> dict:
+    """Throughput and latency percentiles over several windows of :func:`load`."""
+    latencies = [t for r in runs for t in r["latencies"]]
+    elapsed = sum(r["elapsed"] for r in runs)
+    return {"clients": clients, "images": len(latencies), "seconds": elapsed, "images_per_s": len(latencies) / elapsed,
+            "errors": sum(len(r["errors"]) for r in runs), **percentiles(latencies)}  # fmt: skip
+
+
+def batch_histogram(url: str) -> float:
+    text = httpx.get(url + "/metrics").text
+    values = {}
+    for line in text.splitlines():
+        if line.startswith(("glfeat_batch_size_sum", "glfeat_batch_size_count")):
+            name, value = line.rsplit(" ", 1)
+            values[name] = float(value)
+    return values.get("glfeat_batch_size_sum", 0.0) / max(values.get("glfeat_batch_size_count", 1.0), 1.0)
+
+
+def payload_bytes(url: str, body: bytes) -> dict[str, int]:
+    headers = {"content-type": "image/jpeg"}
+    out = {}
+    for name, query, accept in (
+        ("msgpack_float32", "", "application/msgpack"),
+        ("msgpack_float16", "?descriptor_dtype=float16", "application/msgpack"),
+        ("json_float32", "", "application/json"),
+    ):
+        r = httpx.post(url + "/extract" + query, content=body, headers={**headers, "accept": accept}, timeout=120)
+        r.raise_for_status()
+        out[name] = len(r.content)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--weights", default=None, help="checkpoint path (default: ALIKE-N from the shared weights)")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--threads", type=int, default=None, help="torch threads, in-process and in the server")
+    ap.add_argument("--images", type=int, default=32, help="distinct 640x480 images")
+    ap.add_argument("--clients", type=int, default=16)
+    ap.add_argument("--max-batch-size", type=int, default=8)
+    ap.add_argument("--max-delay-ms", type=float, default=10.0)
+    ap.add_argument("--duration", type=float, default=30.0, help="seconds per throughput measurement, all rounds")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating windows per measurement")
+    ap.add_argument("--max-requests", type=int, default=5000, help="cap per phase")
+    ap.add_argument("--max-keypoints", type=int, default=5000)
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    args = ap.parse_args(argv)
+
+    weights = args.weights
+    if weights is None:
+        alike = weights_root() / "alike-n" / "alike-n.pth"
+        weights = str(alike) if alike.is_file() else None
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    model = glfeat.GLFeat.from_pretrained(weights, device=args.device) if weights else glfeat.GLFeat().to(args.device)
+    images = load_images(args.images)
+    bodies = [jpeg(im) for im in images]
+    query = f"?max_keypoints={args.max_keypoints}"
+    figures: dict = {
+        "weights": model.weights_name,
+        "device": args.device,
+        "cpu_count": os.cpu_count(),
+        "load_average_start": os.getloadavg()[0],
+        "jpeg_bytes_mean": float(np.mean([len(b) for b in bodies])),
+    }
+
+    print(f"# weights {model.weights_name}, device {args.device}, {len(images)} images 640x480", flush=True)
+    # Both servers stay up; the three throughput measurements alternate in short windows, round after round, so
+    # that load from elsewhere on the machine hits all three alike.
+    common = {"max_delay_ms": args.max_delay_ms, "max_queue": 256}
+    window = args.duration / args.rounds
+    with (
+        Server(weights, args.device, args.threads, max_batch_size=args.max_batch_size, **common) as on_server,
+        Server(weights, args.device, args.threads, max_batch_size=1, **common) as off_server,
+    ):
+        model.extract_batch(images[: args.max_batch_size], batch_size=args.max_batch_size)  # warm-up
+        base_done = base_s = single_done = single_s = 0.0
+        on_runs, off_runs = [], []
+        for r in range(args.rounds):
+            done, seconds = in_process(model, images, args.max_batch_size, window, args.max_requests)
+            base_done, base_s = base_done + done, base_s + seconds
+            done1, seconds1 = in_process(model, images, 1, window, args.max_requests)
+            single_done, single_s = single_done + done1, single_s + seconds1
+            on_runs.append(load(on_server.url, bodies, args.clients, window, args.max_requests, query))
+            off_runs.append(load(off_server.url, bodies, args.clients, window, args.max_requests, query))
+            rate_on = len(on_runs[-1]["latencies"]) / on_runs[-1]["elapsed"]
+            rate_off = len(off_runs[-1]["latencies"]) / off_runs[-1]["elapsed"]
+            print(f"round {r + 1}/{args.rounds}: in-process {done / seconds:.2f} (one by one {done1 / seconds1:.2f}), "
+                  f"HTTP batching on {rate_on:.2f}, off {rate_off:.2f} images/s", flush=True)  # fmt: skip
+        base, single = base_done / base_s, single_done / single_s
+        figures["in_process_one_by_one_images_per_s"] = single
+        on, off = summary(on_runs, args.clients), summary(off_runs, args.clients)
+        figures["in_process_extract_batch_images_per_s"] = base
+        figures["http_batching_on"] = {**on, "mean_batch_size": batch_histogram(on_server.url)}
+        figures["http_batching_off"] = off
+        print(f"in-process extract_batch(batch_size={args.max_batch_size}): {base:.2f} images/s")
+        print(f"in-process extract_batch(batch_size=1): {single:.2f} images/s")
+        print(f"HTTP {args.clients} clients, batching on : {json.dumps(figures['http_batching_on'])}")
+        print(f"HTTP {args.clients} clients, batching off: {json.dumps(off)}", flush=True)
+        figures["latency"] = {str(args.clients): on}
+        for clients in (1, 4):
+            res = summary([load(on_server.url, bodies, clients, window, args.max_requests, query)], clients)
+            figures["latency"][str(clients)] = res
+            print(f"latency {clients:>2} clients: {json.dumps(res)}", flush=True)
+        figures["payload_bytes_per_image"] = payload_bytes(on_server.url, bodies[0])
+    del model
+
+    figures["ratio_http_vs_in_process"] = on["images_per_s"] / base
+    figures["ratio_http_vs_best_in_process"] = max(on["images_per_s"], off["images_per_s"]) / max(base, single)
+    figures["ratio_batching_on_vs_off"] = on["images_per_s"] / max(off["images_per_s"], 1e-9)
+    figures["load_average_end"] = os.getloadavg()[0]
+    print()
+    print(f"HTTP / in-process extract_batch : {figures['ratio_http_vs_in_process']:.2f}  (target >= 0.8)")
+    print(f"best HTTP / best in-process     : {figures['ratio_http_vs_best_in_process']:.2f}  (either batch size)")
+    print(f"batching on / max_batch_size=1  : {figures['ratio_batching_on_vs_off']:.2f}  (target >= 1.5 on CPU)")
+    print("latency ms (batching on):")
+    for clients in ("1", "4", str(args.clients)):
+        r = figures["latency"][clients]
+        line = f"p50 {r['p50']:.1f}  p95 {r['p95']:.1f}  p99 {r['p99']:.1f}  ({r['images_per_s']:.2f} images/s)"
+        print(f"  {clients:>2} clients: {line}")
+    print("response bytes per image:", json.dumps(figures["payload_bytes_per_image"]))
+    if args.json:
+        args.json.write_text(json.dumps(figures, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,110 @@
+# One pod = one server process = one GPU (nvidia.com/gpu: 1, from the NVIDIA device plugin). Scale with replicas
+# (kubectl scale deploy/glfeat --replicas=N); the scheduler spreads them over the GPU nodes.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: glfeat
+  labels:
+    app.kubernetes.io/name: glfeat
+    app.kubernetes.io/component: server
+spec:
+  replicas: 2
+  revisionHistoryLimit: 3
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: glfeat
+  strategy:
+    type: RollingUpdate
+    rollingUpdate:
+      # GPUs are a fixed pool: replace one pod at a time instead of asking for a spare GPU.
+      maxSurge: 0
+      maxUnavailable: 1
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: glfeat
+        app.kubernetes.io/component: server
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "8000"
+        prometheus.io/path: /metrics
+    spec:
+      # uvicorn drains in-flight requests for GLFEAT_REQUEST_TIMEOUT_S + 5 s after SIGTERM.
+      terminationGracePeriodSeconds: 45
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        seccompProfile:
+          type: RuntimeDefault
+      tolerations:
+        - key: nvidia.com/gpu
+          operator: Exists
+          effect: NoSchedule
+      topologySpreadConstraints:
+        - maxSkew: 1
+          topologyKey: kubernetes.io/hostname
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels:
+              app.kubernetes.io/name: glfeat
+      containers:
+        - name: glfeat
+          image: glfeat
+          imagePullPolicy: IfNotPresent
+          ports:
+            - name: http
+              containerPort: 8000
+          env:
+            - name: GLFEAT_DEVICE
+              value: cuda
+            - name: GLFEAT_MAX_BATCH_SIZE
+              value: "16"
+            - name: GLFEAT_MAX_DELAY_MS
+              value: "5"
+            - name: GLFEAT_MAX_QUEUE
+              value: "128"
+            - name: GLFEAT_DECODE_WORKERS
+              value: "4"
+            - name: GLFEAT_REQUEST_TIMEOUT_S
+              value: "30"
+          resources:
+            requests:
+              cpu: "4"
+              memory: 4Gi
+            limits:
+              memory: 8Gi
+              nvidia.com/gpu: 1
+          startupProbe:
+            httpGet:
+              path: /readyz
+              port: http
+            periodSeconds: 5
+            failureThreshold: 36
+          readinessProbe:
+            httpGet:
+              path: /readyz
+              port: http
+            periodSeconds: 5
+            timeoutSeconds: 3
+            failureThreshold: 2
+          livenessProbe:
+            httpGet:
+              path: /healthz
+              port: http
+            periodSeconds: 10
+            timeoutSeconds: 5
+            failureThreshold: 3
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities:
+              drop: [ALL]
+          volumeMounts:
+            - name: tmp
+              mountPath: /tmp
+      volumes:
+        - name: tmp
+          emptyDir:
+            medium: Memory
+            sizeLimit: 256Mi

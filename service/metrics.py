@@ -1,0 +1,128 @@
+"""Prometheus metrics, one registry per app (so that several apps in one process, e.g. tests, do not collide).
+
+Request, queue and compute time are exported separately, as Triton does. ``rate(glfeat_images_total[1m])`` is the
+throughput in images per second.
+"""
+
+from __future__ import annotations
+
+import time
+
+import torch
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    Info,
+    ProcessCollector,
+    generate_latest,
+)
+
+#: Paths that get their own ``endpoint`` label; anything else is counted as ``other`` (bounded cardinality).
+ENDPOINTS = (
+    "/extract",
+    "/extract/batch",
+    "/match",
+    "/healthz",
+    "/readyz",
+    "/info",
+    "/metrics",
+    "/docs",
+    "/openapi.json",
+)
+
+LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
+BATCH_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 128, 256)
+KEYPOINT_BUCKETS = (0, 10, 100, 250, 500, 1000, 2000, 4000, 8000, 16000, 32000)
+
+
+class Metrics:
+    """The service's metrics. ``render()`` gives the text exposition for ``GET /metrics``."""
+
+    content_type = CONTENT_TYPE_LATEST
+
+    def __init__(self) -> None:
+        self.registry = r = CollectorRegistry()
+        ProcessCollector(registry=r)
+        self.requests = Counter(
+            "glfeat_requests", "HTTP requests answered", ["endpoint", "status"], registry=r
+        )  # exported as glfeat_requests_total
+        self.request_duration = Histogram(
+            "glfeat_request_duration_seconds", "Time from request arrival to response", ["endpoint"],
+            buckets=LATENCY_BUCKETS, registry=r,
+        )  # fmt: skip
+        self.queue_wait = Histogram(
+            "glfeat_queue_wait_seconds",
+            "Time an image waited for its network call",
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.inference = Histogram(
+            "glfeat_inference_duration_seconds", "Duration of one network call (a batch)", buckets=LATENCY_BUCKETS,
+            registry=r,
+        )  # fmt: skip
+        self.batch_size = Histogram("glfeat_batch_size", "Images per network call", buckets=BATCH_BUCKETS, registry=r)
+        self.queue_depth = Gauge("glfeat_queue_depth", "Images waiting for the inference thread", registry=r)
+        self.in_flight = Gauge("glfeat_images_in_flight", "Images admitted and not yet answered", registry=r)
+        self.images = Counter("glfeat_images", "Images processed by the network", registry=r)  # glfeat_images_total
+        self.keypoints = Histogram(
+            "glfeat_keypoints_per_image", "Keypoints returned per image", buckets=KEYPOINT_BUCKETS, registry=r
+        )
+        self.model_info = Info("glfeat_model", "The model being served", registry=r)  # glfeat_model_info
+        self.ready = Gauge("glfeat_ready", "1 once the model is loaded and warmed up", registry=r)
+        self.device_memory = Gauge(
+            "glfeat_device_memory_bytes", "Accelerator memory held by torch", ["kind"], registry=r
+        )
+
+    def bind(self, batcher, device: torch.device) -> None:
+        """Read live values from the batcher (and the CUDA allocator) at scrape time."""
+        self.queue_depth.set_function(lambda: batcher.queue_depth)
+        self.in_flight.set_function(lambda: batcher.admitted)
+        if device.type == "cuda":
+            self.device_memory.labels("allocated").set_function(lambda: torch.cuda.memory_allocated(device))
+            self.device_memory.labels("reserved").set_function(lambda: torch.cuda.memory_reserved(device))
+            self.device_memory.labels("max_allocated").set_function(lambda: torch.cuda.max_memory_allocated(device))
+
+    def observe_batch(self, size: int, inference_s: float, queue_waits_s: list[float]) -> None:
+        """Called by the batcher on the inference thread after each network call."""
+        self.batch_size.observe(size)
+        self.inference.observe(inference_s)
+        self.images.inc(size)
+        for wait in queue_waits_s:
+            self.queue_wait.observe(wait)
+
+    def observe_request(self, path: str, status: int, seconds: float) -> None:
+        endpoint = path if path in ENDPOINTS else "other"
+        self.requests.labels(endpoint, str(status)).inc()
+        self.request_duration.labels(endpoint).observe(seconds)
+
+    def render(self) -> bytes:
+        return generate_latest(self.registry)
+
+
+class MetricsMiddleware:
+    """Pure ASGI middleware: counts every HTTP response by endpoint and status, and times it."""
+
+    def __init__(self, app, metrics: Metrics) -> None:
+        self.app = app
+        self.metrics = metrics
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        start = time.perf_counter()
+        status = 500
+
+        async def send_wrapper(message):
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = int(message["status"])
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_wrapper)
+        finally:
+            self.metrics.observe_request(scope.get("path", ""), status, time.perf_counter() - start)

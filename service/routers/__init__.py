@@ -1,0 +1,2 @@
+"""One router per resource: ``extract`` (/extract, /extract/batch), ``match`` (/match), ``health`` (/healthz,
+/readyz, /info, /metrics)."""

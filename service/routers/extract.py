@@ -1,0 +1,154 @@
+"""``POST /extract`` (one image) and ``POST /extract/batch`` (several, results in order)."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Depends, Query, Request, Response
+from glfeat_client import wire
+
+from .. import pipeline
+from ..app import Runtime
+from ..deps import (
+    EXTRACT_PARAMS,
+    MULTIPART,
+    ExtractParams,
+    binary_responses,
+    deadline,
+    extract_params,
+    image_body_openapi,
+    only_query,
+    read_single_image,
+    read_upload,
+    ready_runtime,
+    response_format,
+)
+from ..errors import ServiceError, bad_parameter
+
+router = APIRouter(tags=["extract"])
+
+DescriptorDtype = Literal["float32", "float16"]
+HEADERS = {"X-GLFeat-Wire-Version": str(wire.WIRE_VERSION)}
+
+
+def _respond(body: bytes, fmt: str) -> Response:
+    return Response(body, media_type=fmt, headers=HEADERS)
+
+
+@router.post(
+    "/extract",
+    summary="Keypoints and descriptors of one image",
+    openapi_extra=image_body_openapi(),
+    responses=binary_responses("extract result (wire format: keypoints, scores, descriptors, image_size, ...)"),
+    dependencies=[Depends(only_query(*EXTRACT_PARAMS, "descriptor_dtype"))],
+)
+async def extract(
+    request: Request,
+    runtime: Annotated[Runtime, Depends(ready_runtime)],
+    params: Annotated[ExtractParams, Depends(extract_params)],
+    fmt: Annotated[str, Depends(response_format)],
+    until: Annotated[float, Depends(deadline)],
+    descriptor_dtype: Annotated[DescriptorDtype, Query(description="dtype of the descriptors on the wire")] = "float32",
+) -> Response:
+    """One image as the raw body (``Content-Type: image/jpeg|png|webp|tiff|bmp``) or the multipart field ``image``.
+
+    Keypoints are always in pixels of the original image (after its EXIF orientation), whatever ``resize`` is.
+    """
+    start = time.monotonic()
+    config = params.to_config(runtime)
+    with runtime.batcher.admit(1):
+        data, content_type = await read_single_image(request, runtime)
+        features, timings = await runtime.extract(data, content_type, config, until)
+        timings["total_ms"] = (time.monotonic() - start) * 1e3
+        result = pipeline.to_result(features, descriptor_dtype, runtime.model_info, timings)
+        body = await runtime.in_pool(wire.encode_extract, result, fmt, deadline=until)
+    return _respond(body, fmt)
+
+
+async def _read_batch(request: Request, runtime: Runtime) -> list[tuple[bytes, str | None]]:
+    content_type = request.headers.get("content-type")
+    base = (content_type or "").split(";", 1)[0].strip().lower()
+    limit = runtime.settings.max_batch_images
+    if base == MULTIPART:
+        async with request.form(
+            max_files=limit + 1, max_fields=limit + 1, max_part_size=runtime.settings.max_bytes
+        ) as form:
+            parts = list(form.multi_items())
+            if len(parts) > limit:
+                raise ServiceError(413, f"{len(parts)} images exceed the limit of {limit} per request")
+            return [await read_upload(part, name) for name, part in parts]
+    if wire.format_of(content_type) == wire.MSGPACK:
+        images = wire.decode_images(await request.body())
+        if len(images) > limit:
+            raise ServiceError(413, f"{len(images)} images exceed the limit of {limit} per request")
+        return [(data, None) for data in images]
+    raise ServiceError(415, f"send the batch as {MULTIPART} or {wire.MSGPACK} (a list of image files), not {base!r}")
+
+
+def _check_batch_type(content_type: str | None) -> None:
+    base = (content_type or "").split(";", 1)[0].strip().lower()
+    if base != MULTIPART and wire.format_of(content_type) != wire.MSGPACK:
+        raise ServiceError(
+            415, f"send the batch as {MULTIPART} or {wire.MSGPACK} (a list of image files), not {base!r}"
+        )
+
+
+@router.post(
+    "/extract/batch",
+    summary="Keypoints and descriptors of several images, results in order",
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {
+                wire.MSGPACK: {"schema": {"type": "string", "format": "binary"}},
+                MULTIPART: {
+                    "schema": {
+                        "type": "object",
+                        "properties": {"images": {"type": "array", "items": {"type": "string", "format": "binary"}}},
+                        "required": ["images"],
+                    }
+                },
+            },
+        }
+    },
+    responses=binary_responses("batch result: {wire_version, results: [extract result, ...]}"),
+    dependencies=[Depends(only_query(*EXTRACT_PARAMS, "descriptor_dtype"))],
+)
+async def extract_batch(
+    request: Request,
+    runtime: Annotated[Runtime, Depends(ready_runtime)],
+    params: Annotated[ExtractParams, Depends(extract_params)],
+    fmt: Annotated[str, Depends(response_format)],
+    until: Annotated[float, Depends(deadline)],
+    descriptor_dtype: Annotated[DescriptorDtype, Query(description="dtype of the descriptors on the wire")] = "float32",
+) -> Response:
+    """Several images: a msgpack list of encoded image files, or multipart file parts (any field names, in order).
+
+    The same options apply to every image; the images are batched with each other and with concurrent requests.
+    A bad image fails the request (its index is in the message).
+    """
+    start = time.monotonic()
+    config = params.to_config(runtime)
+    _check_batch_type(request.headers.get("content-type"))
+    with runtime.batcher.admit(1):  # one place while reading; the images themselves are admitted below
+        images = await _read_batch(request, runtime)
+    if not images:
+        raise bad_parameter("images", "the batch holds no image", "body")
+    with runtime.batcher.admit(len(images)):
+        outcomes = await asyncio.gather(
+            *(runtime.extract(data, ctype, config, until) for data, ctype in images), return_exceptions=True
+        )
+        for i, outcome in enumerate(outcomes):
+            if isinstance(outcome, BaseException):
+                if hasattr(outcome, "detail"):
+                    outcome.detail = f"image {i}: {outcome.detail}"
+                raise outcome
+        total_ms = (time.monotonic() - start) * 1e3
+        results = [
+            pipeline.to_result(features, descriptor_dtype, runtime.model_info, {**timings, "total_ms": total_ms})
+            for features, timings in outcomes
+        ]
+        body = await runtime.in_pool(wire.encode_batch, results, fmt, deadline=until)
+    return _respond(body, fmt)

@@ -1,0 +1,75 @@
+"""``GET /healthz`` (alive), ``GET /readyz`` (weights loaded and warmed up), ``GET /info``, ``GET /metrics``."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Response
+from fastapi.responses import JSONResponse
+from glfeat_client import wire
+
+import glfeat
+from glfeat.config import PRESETS
+
+from ..app import Runtime
+from ..deps import get_runtime, only_query
+
+router = APIRouter(tags=["health"], dependencies=[Depends(only_query())])
+
+
+@router.get("/healthz", summary="Liveness: the process answers")
+async def healthz() -> dict:
+    return {"status": "alive"}
+
+
+@router.get(
+    "/readyz",
+    summary="Readiness: weights loaded and a warm-up pass done (503 before, with Retry-After)",
+    responses={503: {"description": "not ready yet (starting, warming up, failed or shutting down)"}},
+)
+async def readyz(runtime: Annotated[Runtime, Depends(get_runtime)]):
+    if runtime.ready:
+        return {"status": "ready"}
+    return JSONResponse({"status": runtime.state}, status_code=503, headers={"Retry-After": "1"})
+
+
+@router.get("/info", summary="Model, device, precision, batching settings and limits")
+async def info(runtime: Annotated[Runtime, Depends(get_runtime)]) -> dict:
+    s = runtime.settings
+    model = runtime.model
+    return {
+        "service_version": glfeat.__version__,
+        "wire_version": wire.WIRE_VERSION,
+        "state": runtime.state,
+        "model": {
+            **runtime.model_info,
+            "parameters": glfeat.count_parameters(model) if model is not None else None,
+            "gem": model.config.gem if model is not None else None,
+            "descriptor_dim": model.config.descriptor_dim if model is not None else None,
+        },
+        "device": str(model.device) if model is not None else None,
+        "precision": s.precision,
+        "batching": {
+            "max_batch_size": s.max_batch_size,
+            "max_delay_ms": s.max_delay_ms,
+            "max_batch_pixels": s.max_batch_pixels,
+            "max_queue": s.max_queue,
+            "decode_workers": s.decode_workers,
+        },
+        "limits": {
+            "request_timeout_s": s.request_timeout_s,
+            "max_bytes": s.max_bytes,
+            "max_pixels": s.max_pixels,
+            "max_side": s.max_side,
+            "max_batch_images": s.max_batch_images,
+            "max_keypoints_limit": s.max_keypoints_limit,
+            "max_match_features": s.max_match_features,
+        },
+        "presets": sorted(PRESETS),
+        "formats": list(wire.FORMATS),
+    }
+
+
+@router.get("/metrics", summary="Prometheus metrics (text exposition format)")
+async def metrics(runtime: Annotated[Runtime, Depends(get_runtime)]) -> Response:
+    return Response(runtime.metrics.render(), media_type=runtime.metrics.content_type)

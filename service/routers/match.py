@@ -1,0 +1,181 @@
+"""``POST /match``: two images (multipart ``image0``, ``image1``) or two feature sets; mutual nearest neighbours with
+optional ratio test and similarity floor, optional RANSAC verification (``glfeat.match``)."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import Annotated, Literal
+
+import numpy as np
+from fastapi import APIRouter, Depends, Query, Request, Response
+from glfeat_client import wire
+
+from glfeat import match as gmatch
+
+from ..app import Runtime
+from ..deps import (
+    EXTRACT_PARAMS,
+    MULTIPART,
+    ExtractParams,
+    binary_responses,
+    deadline,
+    extract_params,
+    image_body_openapi,
+    only_query,
+    read_upload,
+    ready_runtime,
+    response_format,
+)
+from ..errors import ServiceError, bad_parameter
+
+router = APIRouter(tags=["match"])
+
+Geometry = Literal["homography", "fundamental"]
+MATCH_PARAMS = ("ratio", "min_similarity", "geometry", "ransac_threshold")
+FLOAT_DTYPES = (np.float16, np.float32, np.float64)
+
+
+def _check_features(f: wire.ExtractResult, name: str, limit: int) -> None:
+    if len(f.keypoints) > limit:
+        raise ServiceError(413, f"{name} has {len(f.keypoints)} keypoints; the limit is {limit}")
+    if f.descriptors.dtype not in FLOAT_DTYPES:
+        raise bad_parameter(name, f"{name}.descriptors must be float (<f4 or <f2), got {f.descriptors.dtype}", "body")
+    if f.keypoints.dtype not in FLOAT_DTYPES:
+        raise bad_parameter(name, f"{name}.keypoints must be float, got {f.keypoints.dtype}", "body")
+    if not (np.isfinite(f.keypoints).all() and np.isfinite(f.descriptors).all()):
+        raise bad_parameter(name, f"{name} holds NaN or infinite values", "body")
+
+
+def match_features(
+    f0: wire.ExtractResult,
+    f1: wire.ExtractResult,
+    ratio: float | None,
+    min_similarity: float | None,
+    geometry: str | None,
+    ransac_threshold: float,
+) -> wire.MatchResult:
+    """Worker-pool step: mutual NN (+ ratio, + floor), then optional geometric verification."""
+    kp0, kp1 = f0.keypoints.astype(np.float32), f1.keypoints.astype(np.float32)
+    matches, scores = gmatch.mutual_nn_match(
+        f0.descriptors.astype(np.float32), f1.descriptors.astype(np.float32), ratio=ratio, min_similarity=min_similarity
+    )
+    matrix = inliers = None
+    if geometry is not None:
+        result = gmatch.verify_geometry(kp0, kp1, matches, model=geometry, threshold=ransac_threshold)
+        matrix, inliers = result.matrix, result.inliers
+    return wire.MatchResult(
+        keypoints0=kp0,
+        keypoints1=kp1,
+        matches=matches,
+        match_scores=scores,
+        image_size0=f0.image_size,
+        image_size1=f1.image_size,
+        geometry=geometry,
+        model_matrix=matrix,
+        inliers=inliers,
+    )
+
+
+async def _extract_pair(request: Request, runtime: Runtime, params: ExtractParams, until: float):
+    config = params.to_config(runtime, max_keypoints_limit=runtime.settings.max_match_features)
+    with runtime.batcher.admit(2):
+        async with request.form(max_files=4, max_fields=8, max_part_size=runtime.settings.max_bytes) as form:
+            missing = [f for f in ("image0", "image1") if f not in form]
+            if missing:
+                raise bad_parameter(missing[0], f"multipart body lacks the file field(s) {missing}", "body")
+            parts = [await read_upload(form[f], f) for f in ("image0", "image1")]
+        outcomes = await asyncio.gather(
+            *(runtime.extract(data, ctype, config, until) for data, ctype in parts), return_exceptions=True
+        )
+    for i, outcome in enumerate(outcomes):
+        if isinstance(outcome, BaseException):
+            if hasattr(outcome, "detail"):
+                outcome.detail = f"image{i}: {outcome.detail}"
+            raise outcome
+    (feat0, t0), (feat1, t1) = outcomes
+    sets = [
+        wire.ExtractResult(f.keypoints, f.scores, f.descriptors, tuple(f.image_size), {}, {}) for f in (feat0, feat1)
+    ]
+    timings = {k: max(t0[k], t1[k]) for k in t0}
+    return sets, timings
+
+
+@router.post(
+    "/match",
+    summary="Match two images or two feature sets",
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {
+                **image_body_openapi(("image0", "image1"), raw=False)["requestBody"]["content"],
+                wire.MSGPACK: {"schema": {"type": "string", "format": "binary"}},
+                wire.JSON: {
+                    "schema": {
+                        "type": "object",
+                        "properties": {"features0": {"type": "object"}, "features1": {"type": "object"}},
+                        "required": ["features0", "features1"],
+                    }
+                },
+            },
+        }
+    },
+    responses=binary_responses("match result (keypoints0/1, matches, match_scores, geometry, model_matrix, inliers)"),
+    dependencies=[Depends(only_query(*EXTRACT_PARAMS, *MATCH_PARAMS))],
+)
+async def match(
+    request: Request,
+    runtime: Annotated[Runtime, Depends(ready_runtime)],
+    params: Annotated[ExtractParams, Depends(extract_params)],
+    fmt: Annotated[str, Depends(response_format)],
+    until: Annotated[float, Depends(deadline)],
+    ratio: Annotated[
+        float | None, Query(gt=0.0, le=1.0, allow_inf_nan=False, description="Lowe's ratio test (both directions)")
+    ] = None,
+    min_similarity: Annotated[
+        float | None, Query(ge=-1.0, le=1.0, allow_inf_nan=False, description="drop matches below this cosine")
+    ] = None,
+    geometry: Annotated[Geometry | None, Query(description="RANSAC verification (MAGSAC++)")] = None,
+    ransac_threshold: Annotated[
+        float, Query(gt=0.0, le=1000.0, allow_inf_nan=False, description="inlier threshold in pixels")
+    ] = 3.0,
+) -> Response:
+    """Two images as multipart fields ``image0`` and ``image1`` (extraction options apply to both), or two feature
+    sets as ``{"features0": ..., "features1": ...}`` in msgpack or JSON (e.g. two earlier ``/extract`` responses).
+    """
+    start = time.monotonic()
+    content_type = request.headers.get("content-type")
+    base = (content_type or "").split(";", 1)[0].strip().lower()
+    if base == MULTIPART:
+        (f0, f1), timings = await _extract_pair(request, runtime, params, until)
+    elif (body_fmt := wire.format_of(content_type)) is not None:
+        with runtime.batcher.admit(1):
+            body = await request.body()
+            f0, f1 = await runtime.in_pool(wire.decode_match_request, body, body_fmt, deadline=until)
+        timings = {}
+    else:
+        raise ServiceError(
+            415, f"send two images as {MULTIPART} or two feature sets as {wire.MSGPACK} / {wire.JSON}, not {base!r}"
+        )
+    limit = runtime.settings.max_match_features
+    _check_features(f0, "features0", limit)
+    _check_features(f1, "features1", limit)
+    if f0.descriptors.shape[1] != f1.descriptors.shape[1]:
+        raise bad_parameter(
+            "features1",
+            f"descriptor dimensions differ: {f0.descriptors.shape[1]} and {f1.descriptors.shape[1]}",
+            "body",
+        )
+    with runtime.batcher.admit(1):
+        t = time.monotonic()
+        result = await runtime.in_pool(
+            match_features, f0, f1, ratio, min_similarity, geometry, ransac_threshold, deadline=until
+        )
+        result.model = runtime.model_info
+        result.timings = {
+            **timings,
+            "match_ms": (time.monotonic() - t) * 1e3,
+            "total_ms": (time.monotonic() - start) * 1e3,
+        }
+        body = await runtime.in_pool(wire.encode_match, result, fmt, deadline=until)
+    return Response(body, media_type=fmt, headers={"X-GLFeat-Wire-Version": str(wire.WIRE_VERSION)})

@@ -1,0 +1,58 @@
+"""Service settings: environment variables ``GLFEAT_<FIELD>`` (e.g. ``GLFEAT_MAX_BATCH_SIZE=16``) and the matching
+``glfeat serve`` flags (``--max-batch-size 16``); flags win over the environment."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+MiB = 1024 * 1024
+
+
+class Settings(BaseSettings):
+    """Everything the service can be told. Each field is one environment variable and one CLI flag."""
+
+    model_config = SettingsConfigDict(env_prefix="GLFEAT_", extra="forbid", frozen=True)
+
+    # --- network
+    host: str = Field("127.0.0.1", description="address to bind")
+    port: int = Field(8000, ge=0, le=65535, description="TCP port (0: any free port)")
+    log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
+
+    # --- model
+    weights: str = Field("default", description="shipped weights name or path of a checkpoint")
+    allow_random_weights: bool = Field(
+        False, description="serve a randomly initialised model when the default weights are not shipped (dev/tests)"
+    )
+    device: str | None = Field(None, description="cpu, cuda or cuda:N (default: cuda when available)")
+    precision: Literal["float32", "float16", "bfloat16"] = "float32"
+    torch_threads: int | None = Field(None, ge=1, description="torch intra-op CPU threads (default: torch's)")
+    warmup: bool = Field(True, description="run one warm-up pass before /readyz turns ready")
+
+    # --- batching
+    max_batch_size: int = Field(8, ge=1, le=256, description="most images per network call")
+    max_delay_ms: float = Field(5.0, ge=0.0, le=10_000.0, description="longest wait for more images after the first")
+    max_batch_pixels: int = Field(16_000_000, ge=1, description="most network-input pixels (padded) in one batch")
+    max_queue: int = Field(64, ge=1, description="most images admitted at once (decoding, queued or running)")
+    decode_workers: int = Field(2, ge=1, le=64, description="threads that decode, pre-process and encode")
+
+    # --- limits
+    request_timeout_s: float = Field(30.0, gt=0.0, description="deadline of a request from arrival (504 after)")
+    max_bytes: int = Field(32 * MiB, ge=1, description="largest request body (413 above)")
+    max_pixels: int = Field(40_000_000, ge=1, description="largest image width*height, read from the header (413)")
+    max_side: int = Field(16_384, ge=1, description="largest image width or height (413)")
+    max_batch_images: int = Field(32, ge=1, description="most images in one /extract/batch request (413)")
+    max_keypoints_limit: int = Field(20_000, ge=1, description="largest max_keypoints a request may ask for")
+    max_match_features: int = Field(10_000, ge=1, description="most keypoints per feature set sent to /match")
+
+    @model_validator(mode="after")
+    def _check(self) -> Settings:
+        if self.precision == "float16" and self.device is not None and not self.device.startswith("cuda"):
+            raise ValueError("precision float16 needs a CUDA device; use bfloat16 or float32 on CPU")
+        return self
+
+    @property
+    def max_delay_s(self) -> float:
+        return self.max_delay_ms / 1000.0

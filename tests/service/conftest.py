@@ -1,0 +1,159 @@
+"""Fixtures for the service tests: a seeded random model, small synthetic images, an in-process app factory and a
+"gate" that holds the real model inside its forward pass (to observe warm-up, overload and deadlines
+deterministically, without any wall-clock threshold)."""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+import warnings
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import glfeat
+from service import Settings, create_app
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    from fastapi.testclient import TestClient
+
+#: Every bounded wait in these tests gives up after this long (a hang fails instead of blocking CI).
+WAIT_S = 60.0
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """The CI machine has two cores shared with other work: one intra-op thread per test process."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def seeded_model() -> glfeat.GLFeat:
+    """The random model ``service.app.load_model`` serves with ``allow_random_weights`` (seed 0)."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        return glfeat.GLFeat().eval()
+
+
+@pytest.fixture(scope="session")
+def model() -> glfeat.GLFeat:
+    return seeded_model()
+
+
+def make_image(width: int, height: int, seed: int = 0) -> np.ndarray:
+    """A textured H x W x 3 uint8 RGB image (blobs, lines and noise) that gives plenty of keypoints."""
+    rng = np.random.default_rng(seed)
+    img = np.full((height, width, 3), 127, np.uint8)
+    for _ in range(max(4, width * height // 1500)):
+        colour = tuple(int(c) for c in rng.integers(0, 256, 3))
+        x, y = int(rng.integers(0, width)), int(rng.integers(0, height))
+        if rng.random() < 0.5:
+            cv2.circle(img, (x, y), int(rng.integers(2, max(3, width // 10))), colour, -1)
+        else:
+            x2, y2 = int(rng.integers(0, width)), int(rng.integers(0, height))
+            cv2.line(img, (x, y), (x2, y2), colour, int(rng.integers(1, 4)))
+    noise = rng.integers(-12, 13, img.shape)
+    return np.clip(img.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+
+
+def encode(image: np.ndarray, ext: str = ".png", **params) -> bytes:
+    """Encode an RGB image with OpenCV (``.png`` is lossless, so decoding gives ``image`` back)."""
+    flags = []
+    for k, v in params.items():
+        flags += [getattr(cv2, k), v]
+    ok, buf = cv2.imencode(ext, cv2.cvtColor(image, cv2.COLOR_RGB2BGR), flags)
+    assert ok
+    return buf.tobytes()
+
+
+def decoded(data: bytes) -> np.ndarray:
+    """What the service decodes from ``data`` (RGB), to compare against ``GLFeat.extract``."""
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+def _by_position(f):
+    # a batched network call rounds differently from a single one in the last bits (~1e-7), which can swap the
+    # order of two keypoints with equal scores: compare the sets, sorted by position
+    order = np.lexsort((np.round(f.keypoints[:, 1], 2), np.round(f.keypoints[:, 0], 2)))
+    return f.keypoints[order], f.scores[order], f.descriptors[order].astype(np.float32)
+
+
+def assert_same_features(got, want, atol: float = 1e-4) -> None:
+    """Service result (wire.ExtractResult) vs ``GLFeat.extract(...).numpy()``: same keypoints, scores, descriptors."""
+    assert tuple(got.image_size) == tuple(want.image_size)
+    assert got.keypoints.shape == want.keypoints.shape, (got.keypoints.shape, want.keypoints.shape)
+    assert got.descriptors.shape == want.descriptors.shape
+    kp0, sc0, de0 = _by_position(got)
+    kp1, sc1, de1 = _by_position(want)
+    np.testing.assert_allclose(kp0, kp1, atol=atol)
+    np.testing.assert_allclose(sc0, sc1, atol=atol)
+    desc_atol = 2e-3 if got.descriptors.dtype == np.float16 else atol
+    np.testing.assert_allclose(de0, de1, atol=desc_atol)
+
+
+def wait_ready(client, timeout_s: float = WAIT_S) -> None:
+    """Poll ``/readyz`` (bounded) until it answers 200."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if client.get("/readyz").status_code == 200:
+            return
+        time.sleep(0.02)
+    raise AssertionError("service not ready in time")
+
+
+@contextlib.contextmanager
+def serve(settings: Settings | None = None, model: glfeat.GLFeat | None = None, ready: bool = True):
+    """An in-process app with its lifespan running, as a TestClient; waits for readiness unless ``ready=False``."""
+    settings = settings or Settings(max_delay_ms=2.0)
+    app = create_app(settings, model=model if model is not None else seeded_model())
+    with TestClient(app) as client:
+        if ready:
+            wait_ready(client)
+        yield client
+
+
+class Gate:
+    """Holds the real model inside ``levels`` (a forward pre-hook on its first block) until :meth:`open`.
+
+    ``entered`` is set each time a network call reaches the gate; every wait is bounded by :data:`WAIT_S`.
+    """
+
+    def __init__(self, model: glfeat.GLFeat) -> None:
+        self.entered = threading.Event()
+        self._open = threading.Event()
+        self._handle = model.block1.register_forward_pre_hook(self._hook)
+
+    def _hook(self, module, args):
+        self.entered.set()
+        self._open.wait(WAIT_S)
+
+    def open(self) -> None:
+        self._open.set()
+
+    def remove(self) -> None:
+        self._open.set()
+        self._handle.remove()
+
+
+def metric_value(text: str, name: str) -> float:
+    """The value of one sample line ``name{...} value`` of a Prometheus exposition (0 when absent)."""
+    for line in text.splitlines():
+        if line.startswith(name + " ") or (line.startswith(name + "{") and line.split(" ")[0] == name):
+            return float(line.rsplit(" ", 1)[1])
+    return 0.0
+
+
+def sample(text: str, name: str, **labels: str) -> float:
+    """The value of the sample ``name`` with exactly these labels (0 when absent)."""
+    want = name + ("{" + ",".join(f'{k}="{v}"' for k, v in labels.items()) + "}" if labels else "")
+    for line in text.splitlines():
+        key, _, value = line.rpartition(" ")
+        if key == want:
+            return float(value)
+    return 0.0
