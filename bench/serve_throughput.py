@@ -30,6 +30,7 @@ from pathlib import Path
 import cv2
 import httpx
 import numpy as np
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -65,14 +66,23 @@ def percentiles(values: list[float]) -> dict[str, float]:
 
 
 # ------------------------------------------------------------------------------------------------ in-process
-def in_process(model, images, batch_size: int, duration: float, max_images: int) -> tuple[int, float]:
-    """Images done and seconds taken by back-to-back ``extract_batch`` calls for about ``duration`` s."""
-    done, start = 0, time.perf_counter()
-    while time.perf_counter() - start < duration and done < max_images:
-        chunk = [images[(done + i) % len(images)] for i in range(batch_size)]
-        model.extract_batch(chunk, batch_size=batch_size)
-        done += batch_size
-    return done, time.perf_counter() - start
+def in_process(
+    model, images, batch_size: int, duration: float, max_images: int, workers: int = 1, threads: int | None = None
+) -> tuple[int, float]:
+    """Images done and seconds taken by back-to-back ``extract_batch`` calls for about ``duration`` s, with
+    ``workers`` threads sharing each batch and ``threads`` torch threads (process-wide, restored after)."""
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads or before)
+    try:
+        done, start = 0, time.perf_counter()
+        while time.perf_counter() - start < duration and done < max_images:
+            chunk = [images[(done + i) % len(images)] for i in range(batch_size)]
+            model.extract_batch(chunk, batch_size=batch_size, workers=workers)
+            done += batch_size
+        return done, time.perf_counter() - start
+    finally:
+        torch.set_num_threads(before)
 
 
 # ---------------------------------------------------------------------------------------------------- server
@@ -207,8 +217,6 @@ def main(argv: list[str] | None = None) -> int:
         alike = weights_root() / "alike-n" / "alike-n.pth"
         weights = str(alike) if alike.is_file() else None
     if args.threads:
-        import torch
-
         torch.set_num_threads(args.threads)
     model = glfeat.GLFeat.from_pretrained(weights, device=args.device) if weights else glfeat.GLFeat().to(args.device)
     images = load_images(args.images)
@@ -232,26 +240,35 @@ def main(argv: list[str] | None = None) -> int:
         Server(weights, args.device, args.threads, max_batch_size=1, **common) as off_server,
     ):
         model.extract_batch(images[: args.max_batch_size], batch_size=args.max_batch_size)  # warm-up
-        base_done = base_s = single_done = single_s = 0.0
+        base_done = base_s = single_done = single_s = par_done = par_s = 0.0
         on_runs, off_runs = [], []
+        cores = torch.get_num_threads()
         for r in range(args.rounds):
             done, seconds = in_process(model, images, args.max_batch_size, window, args.max_requests)
             base_done, base_s = base_done + done, base_s + seconds
+            # the server's CPU default: one worker per core, one torch thread each
+            donep, secondsp = in_process(model, images, args.max_batch_size, window, args.max_requests, cores, 1)
+            par_done, par_s = par_done + donep, par_s + secondsp
             done1, seconds1 = in_process(model, images, 1, window, args.max_requests)
             single_done, single_s = single_done + done1, single_s + seconds1
             on_runs.append(load(on_server.url, bodies, args.clients, window, args.max_requests, query))
             off_runs.append(load(off_server.url, bodies, args.clients, window, args.max_requests, query))
             rate_on = len(on_runs[-1]["latencies"]) / on_runs[-1]["elapsed"]
             rate_off = len(off_runs[-1]["latencies"]) / off_runs[-1]["elapsed"]
-            print(f"round {r + 1}/{args.rounds}: in-process {done / seconds:.2f} (one by one {done1 / seconds1:.2f}), "
+            print(f"round {r + 1}/{args.rounds}: in-process {done / seconds:.2f} ({cores} workers "
+                  f"{donep / secondsp:.2f}, one by one {done1 / seconds1:.2f}), "
                   f"HTTP batching on {rate_on:.2f}, off {rate_off:.2f} images/s", flush=True)  # fmt: skip
-        base, single = base_done / base_s, single_done / single_s
+        base, single, par = base_done / base_s, single_done / single_s, par_done / par_s
         figures["in_process_one_by_one_images_per_s"] = single
+        figures["in_process_extract_batch_workers_images_per_s"] = par
+        figures["in_process_workers"] = cores
         on, off = summary(on_runs, args.clients), summary(off_runs, args.clients)
         figures["in_process_extract_batch_images_per_s"] = base
         figures["http_batching_on"] = {**on, "mean_batch_size": batch_histogram(on_server.url)}
         figures["http_batching_off"] = off
         print(f"in-process extract_batch(batch_size={args.max_batch_size}): {base:.2f} images/s")
+        print(f"in-process extract_batch(batch_size={args.max_batch_size}, workers={cores}, 1 thread each): "
+              f"{par:.2f} images/s")  # fmt: skip
         print(f"in-process extract_batch(batch_size=1): {single:.2f} images/s")
         print(f"HTTP {args.clients} clients, batching on : {json.dumps(figures['http_batching_on'])}")
         print(f"HTTP {args.clients} clients, batching off: {json.dumps(off)}", flush=True)
@@ -264,12 +281,12 @@ def main(argv: list[str] | None = None) -> int:
     del model
 
     figures["ratio_http_vs_in_process"] = on["images_per_s"] / base
-    figures["ratio_http_vs_best_in_process"] = max(on["images_per_s"], off["images_per_s"]) / max(base, single)
+    figures["ratio_http_vs_best_in_process"] = max(on["images_per_s"], off["images_per_s"]) / max(base, single, par)
     figures["ratio_batching_on_vs_off"] = on["images_per_s"] / max(off["images_per_s"], 1e-9)
     figures["load_average_end"] = os.getloadavg()[0]
     print()
     print(f"HTTP / in-process extract_batch : {figures['ratio_http_vs_in_process']:.2f}  (target >= 0.8)")
-    print(f"best HTTP / best in-process     : {figures['ratio_http_vs_best_in_process']:.2f}  (either batch size)")
+    print(f"best HTTP / best in-process     : {figures['ratio_http_vs_best_in_process']:.2f}  (any in-process mode)")
     print(f"batching on / max_batch_size=1  : {figures['ratio_batching_on_vs_off']:.2f}  (target >= 1.5 on CPU)")
     print("latency ms (batching on):")
     for clients in ("1", "4", str(args.clients)):

@@ -96,10 +96,17 @@ def padded_size(height: int, width: int) -> tuple[int, int]:
 
 
 def pad_batch(images: list[torch.Tensor]) -> torch.Tensor:
-    """Zero-pad (bottom, right) equally sized (3, H, W) images to a multiple of 32 and stack them."""
-    h, w = images[0].shape[-2:]
-    ph, pw = padded_size(h, w)
-    return torch.stack([F.pad(im, (0, pw - w, 0, ph - h)) for im in images])
+    """Zero-pad (bottom, right) each (3, H, W) image to its multiple-of-32 size and stack them.
+
+    Raises:
+        ValueError: the images do not share one padded size (batch only such images: each must see exactly the
+            padding it would see alone).
+    """
+    sizes = {padded_size(*im.shape[-2:]) for im in images}
+    if len(sizes) != 1:
+        raise ValueError(f"pad_batch needs images of one padded size, got {sorted(sizes)}")
+    ph, pw = sizes.pop()
+    return torch.stack([F.pad(im, (0, pw - im.shape[-1], 0, ph - im.shape[-2])) for im in images])
 
 
 def fast_scores(net: GLFeatNet, levels: list[torch.Tensor]) -> torch.Tensor:

@@ -7,6 +7,8 @@ import dataclasses
 import importlib.resources
 import re
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -43,6 +45,42 @@ def _alike_key_map(net: GLFeatNet) -> dict[str, str]:
     if unexpected:
         raise RuntimeError(f"GLFeat layers without an ALIKE-N counterpart: {unexpected}")
     return {k: k for k in keys}  # ALIKE-N's names are kept verbatim for the FEM and FFM
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedImage:
+    """One image validated, on the model's device and resized, ready to be batched (:meth:`GLFeat.prepare`).
+
+    Attributes:
+        tensor: (3, H, W) float32 in [0, 1], the network input before padding.
+        scale: ``(sx, sy)`` from network-input pixels to original pixels.
+        image_size: ``(width, height)`` of the original image.
+        config: this image's extraction options.
+    """
+
+    tensor: torch.Tensor
+    scale: tuple[float, float]
+    image_size: tuple[int, int]
+    config: ExtractConfig
+
+    @property
+    def height(self) -> int:
+        return int(self.tensor.shape[1])
+
+    @property
+    def width(self) -> int:
+        return int(self.tensor.shape[2])
+
+    @property
+    def key(self) -> tuple[int, int]:
+        """Images with the same key may share one network call: the padded (multiple of 32) input size."""
+        return inf.padded_size(self.height, self.width)
+
+    @property
+    def pixels(self) -> int:
+        """Padded network-input pixels."""
+        h, w = self.key
+        return h * w
 
 
 class GLFeat(GLFeatNet):
@@ -134,61 +172,96 @@ class GLFeat(GLFeatNet):
         max_keypoints: int | None = DEFAULT_MAX_KEYPOINTS,
         config: ExtractConfig | None = None,
         batch_size: int = 8,
+        workers: int = 1,
         **options,
     ) -> list[Features]:
         """:meth:`extract` for several images of any sizes; each result equals ``extract`` of that image alone.
 
         Images whose network input (after resize and padding to a multiple of 32) has the same size run through the
-        network together, at most ``batch_size`` at a time.
+        network together, at most ``batch_size`` at a time. ``workers`` > 1 runs that many groups at once in threads
+        (see :meth:`extract_prepared`).
         """
         cfg = _merge_config(config, max_keypoints, options)
         if isinstance(images, torch.Tensor) and images.ndim == 4:
             images = list(images)
-        prepared = [self._prepare(im, cfg) for im in images]
-        results: list[Features | None] = [None] * len(prepared)
-        groups: dict[tuple[int, int], list[int]] = {}
-        for i, (tensor, _, _) in enumerate(prepared):
-            groups.setdefault(tuple(tensor.shape[-2:]), []).append(i)
-        for idx in groups.values():
-            for start in range(0, len(idx), batch_size):
-                chunk = idx[start : start + batch_size]
-                outs = self._run_fast([prepared[i][0] for i in chunk], cfg)
-                for i, (kp, sc, desc) in zip(chunk, outs, strict=True):
-                    _, scale, size = prepared[i]
-                    results[i] = Features(inf.map_to_original(kp, scale), sc, desc, size)
-        return results  # type: ignore[return-value]
+        return self.extract_prepared([self.prepare(im, cfg) for im in images], workers=workers, batch_size=batch_size)
 
     def extract_dense(
         self, image, max_keypoints: int | None = DEFAULT_MAX_KEYPOINTS, config: ExtractConfig | None = None, **options
     ):
         """The reference path: the full dense 129-channel map, as in training. Same result as :meth:`extract`."""
         cfg = _merge_config(config, max_keypoints, options)
-        tensor, scale, size = self._prepare(image, cfg)
-        h, w = tensor.shape[-2:]
+        p = self.prepare(image, cfg)
         with torch.inference_mode(), self._autocast(cfg.precision):
-            maps: DenseMaps = self(inf.pad_batch([tensor]).contiguous(memory_format=torch.channels_last))
-        scores = torch.sigmoid(maps.logits[0, 0].float())[:h, :w]
+            maps: DenseMaps = self(inf.pad_batch([p.tensor]).contiguous(memory_format=torch.channels_last))
+        scores = torch.sigmoid(maps.logits[0, 0].float())[: p.height, : p.width]
         kp, sc = inf.detect(scores, cfg)
         desc = inf.dense_descriptors(maps.descriptors[0].float(), kp)
-        return Features(inf.map_to_original(kp, scale), sc, desc, size)
+        return Features(inf.map_to_original(kp, p.scale), sc, desc, p.image_size)
 
-    def _prepare(self, image, cfg: ExtractConfig) -> tuple[torch.Tensor, tuple[float, float], tuple[int, int]]:
+    # ------------------------------------------------------------ the steps, for callers that batch themselves
+    def prepare(self, image, config: ExtractConfig | None = None) -> PreparedImage:
+        """Validate, move to the model's device and resize one image (no padding yet). See :class:`PreparedImage`."""
+        cfg = config or ExtractConfig()
         tensor = inf.image_to_tensor(image).to(self.device)
         size = (int(tensor.shape[2]), int(tensor.shape[1]))
         tensor, scale = inf.resize_long_edge(tensor, cfg.resize)
-        return tensor, scale, size
+        return PreparedImage(tensor, scale, size, cfg)
 
-    def _run_fast(self, tensors: list[torch.Tensor], cfg: ExtractConfig):
-        h, w = tensors[0].shape[-2:]
+    def extract_prepared(
+        self, items: Sequence[PreparedImage], workers: int = 1, batch_size: int | None = None
+    ) -> list[Features]:
+        """Features of prepared images; each equals :meth:`extract` of that image alone with its own config.
+
+        Images are batched only with images of the same padded size (so the network sees exactly the padding it
+        would see alone); detection and description run per image with that image's options.
+
+        Args:
+            items: prepared images (any sizes, any configs).
+            workers: run up to this many same-size groups at once in threads. On CPU, ``torch.set_num_threads(1)``
+                with one worker per core gives more images/s than intra-op threads over one batch (small
+                convolutions scale poorly across threads and stall when a core is shared); on CUDA keep 1.
+            batch_size: most images in one network call (``None``: no limit).
+        """
+        groups: dict[tuple[int, int, str], list[int]] = {}
+        for i, p in enumerate(items):
+            groups.setdefault((*p.key, p.config.precision), []).append(i)
+        step = batch_size or len(items) or 1
+        idx_groups = [idx[s : s + step] for idx in groups.values() for s in range(0, len(idx), step)]
+        if workers > 1 and len(idx_groups) < workers:  # split large groups so that every worker has work
+            split = []
+            for idx in idx_groups:
+                n = max(1, min(len(idx), workers // len(idx_groups)))
+                split += [idx[k::n] for k in range(n)]
+            idx_groups = split
+        outs = self._map(lambda idx: self._run_group([items[i] for i in idx]), idx_groups, workers)
+        results: list[Features | None] = [None] * len(items)
+        for idx, out in zip(idx_groups, outs, strict=True):
+            for i, f in zip(idx, out, strict=True):
+                results[i] = f
+        return results  # type: ignore[return-value]
+
+    def _map(self, fn, jobs: list, workers: int) -> list:
+        if workers <= 1 or len(jobs) <= 1:
+            return [fn(j) for j in jobs]
+        pool = self.__dict__.get("_pool")
+        if pool is None or pool._max_workers < workers:
+            pool = self.__dict__["_pool"] = ThreadPoolExecutor(workers, thread_name_prefix="glfeat-extract")
+        return list(pool.map(fn, jobs))
+
+    def _run_group(self, items: list[PreparedImage]) -> list[Features]:
+        precision = items[0].config.precision
         with torch.inference_mode():
-            with self._autocast(cfg.precision):
+            with self._autocast(precision):
                 # channels_last halves the encoder's time on CPU (oneDNN) and is neutral on CUDA
-                levels = self.levels(inf.pad_batch(tensors).contiguous(memory_format=torch.channels_last))
-            scores = inf.fast_scores(self, levels)[:, :h, :w]
+                x = inf.pad_batch([p.tensor for p in items]).contiguous(memory_format=torch.channels_last)
+                levels = self.levels(x)
+            scores = inf.fast_scores(self, levels)
             out = []
-            for b in range(len(tensors)):
-                kp, sc = inf.detect(scores[b], cfg)
-                out.append((kp, sc, inf.fast_descriptors(self, levels, b, kp)))
+            for b, p in enumerate(items):
+                kp, sc = inf.detect(scores[b, : p.height, : p.width], p.config)
+                desc = inf.fast_descriptors(self, levels, b, kp)
+                out.append(Features(inf.map_to_original(kp, p.scale), sc, desc, p.image_size))
         return out
 
     def _autocast(self, precision: str):

@@ -75,16 +75,25 @@ class Runtime:
         self.batcher: Batcher | None = None
         self.state = "starting"  # starting -> warming up -> ready | failed: ... -> shutting down
         self.model_info: dict[str, Any] = {}
+        self.inference_workers = 1
+        self._threads_before = 0
 
     # ----------------------------------------------------------------------------------------------- lifecycle
     def setup(self) -> None:
         """Load the model (unless injected), start the pool and the inference thread."""
         s = self.settings
-        if s.torch_threads:
-            torch.set_num_threads(s.torch_threads)
         if self.model is None:
             self.model = load_model(s)
         self.model.eval()
+        # process-wide torch threads: set here (not at import), restored at shutdown
+        self._threads_before = torch.get_num_threads()
+        cores = self._threads_before
+        if self.model.device.type == "cuda":
+            self.inference_workers = s.inference_workers or 1
+        else:
+            self.inference_workers = s.inference_workers or cores
+        threads = s.torch_threads or max(1, cores // self.inference_workers)
+        torch.set_num_threads(threads)
         if s.precision == "float16" and self.model.device.type != "cuda":
             raise StartupError("precision float16 needs a CUDA device; use bfloat16 or float32 on CPU")
         self.model_info = {"name": "glfeat", "weights": self.model.weights_name, "version": glfeat.__version__}
@@ -112,9 +121,7 @@ class Runtime:
                 rng = np.random.default_rng(0)
                 image = rng.integers(0, 256, (*WARMUP_SIZE, 3), dtype=np.uint8)
                 deadline = time.monotonic() + max(self.settings.request_timeout_s, 300.0)
-                prepared = await self.in_pool(
-                    pipeline.prepare, image, self.config(), self.model.device, deadline=deadline
-                )
+                prepared = await self.in_pool(pipeline.prepare, self.model, image, self.config(), deadline=deadline)
                 # a full batch, so that the batcher closes it at once instead of waiting max_delay for more
                 copies = min(self.settings.max_batch_size, self.settings.max_queue)
                 await asyncio.gather(
@@ -136,6 +143,8 @@ class Runtime:
             self.batcher.stop(timeout_s=self.settings.request_timeout_s)
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
+        if self._threads_before:
+            torch.set_num_threads(self._threads_before)
 
     @property
     def ready(self) -> bool:
@@ -166,10 +175,10 @@ class Runtime:
                 f"network input of {w} x {h} pixels exceeds max_batch_pixels={self.settings.max_batch_pixels}; "
                 "ask for a smaller resize",
             )
-        return pipeline.prepare(image, config, self.model.device)
+        return pipeline.prepare(self.model, image, config)
 
     def _predict(self, items: list[pipeline.Prepared]):
-        return pipeline.predict(self.model, items, self.settings.precision)
+        return pipeline.predict(self.model, items, self.inference_workers)
 
     async def extract(
         self, data: bytes, content_type: str | None, config: ExtractConfig, deadline: float

@@ -28,7 +28,16 @@ class Settings(BaseSettings):
     )
     device: str | None = Field(None, description="cpu, cuda or cuda:N (default: cuda when available)")
     precision: Literal["float32", "float16", "bfloat16"] = "float32"
-    torch_threads: int | None = Field(None, ge=1, description="torch intra-op CPU threads (default: torch's)")
+    torch_threads: int | None = Field(
+        None, ge=1, description="torch intra-op CPU threads (default: torch's, divided among the inference workers)"
+    )
+    inference_workers: int | None = Field(
+        None,
+        ge=1,
+        le=64,
+        description="threads that run parts of a batch at once (default: 1 on CUDA; on CPU one per core, each "
+        "with one torch thread: small convolutions scale poorly across intra-op threads)",
+    )
     warmup: bool = Field(True, description="run one warm-up pass before /readyz turns ready")
 
     # --- batching

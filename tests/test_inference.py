@@ -5,6 +5,7 @@ import pytest
 import torch
 
 import glfeat
+from glfeat import inference as inf
 
 
 def _ulp_tolerance(a: np.ndarray) -> np.ndarray:
@@ -230,3 +231,22 @@ def test_explicit_max_keypoints_overrides_a_preset(alike_model, photo_small):
     assert len(alike_model.extract(photo_small, config=cfg)) == 2048
     assert len(alike_model.extract(photo_small, config=cfg, max_keypoints=3000)) == 3000
     assert len(alike_model.extract(photo_small, config=cfg, max_keypoints=5000)) > 2048
+
+
+def test_extract_prepared_per_image_configs_and_workers(alike_model, photo_small, graffiti):
+    """The batching API of the service: mixed sizes and per-image options, run by two worker threads."""
+    configs = [
+        glfeat.ExtractConfig(max_keypoints=300),
+        glfeat.ExtractConfig(max_keypoints=700, subpixel=False),
+        glfeat.ExtractConfig(max_keypoints=None, detection_threshold=0.4),
+        glfeat.ExtractConfig(max_keypoints=500, resize=256),
+        glfeat.ExtractConfig(max_keypoints=400, nms_radius=3),
+    ]
+    images = [photo_small, photo_small, graffiti[:320, :416], graffiti, graffiti[:321, :413]]
+    items = [alike_model.prepare(im, cfg) for im, cfg in zip(images, configs, strict=True)]
+    for workers in (1, 2):
+        got = alike_model.extract_prepared(items, workers=workers)
+        for image, cfg, f in zip(images, configs, got, strict=True):
+            assert_same_features(f, alike_model.extract(image, config=cfg))
+    with pytest.raises(ValueError, match="one padded size"):
+        inf.pad_batch([items[0].tensor, items[3].tensor])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
+import torch
 from fastapi import APIRouter, Depends, Response
 from fastapi.responses import JSONResponse
 from glfeat_client import wire
@@ -55,6 +56,8 @@ async def info(runtime: Annotated[Runtime, Depends(get_runtime)]) -> dict:
             "max_batch_pixels": s.max_batch_pixels,
             "max_queue": s.max_queue,
             "decode_workers": s.decode_workers,
+            "inference_workers": runtime.inference_workers,
+            "torch_threads": torch.get_num_threads(),
         },
         "limits": {
             "request_timeout_s": s.request_timeout_s,
