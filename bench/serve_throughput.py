@@ -67,7 +67,14 @@ def percentiles(values: list[float]) -> dict[str, float]:
 
 # ------------------------------------------------------------------------------------------------ in-process
 def in_process(
-    model, images, batch_size: int, duration: float, max_images: int, workers: int = 1, threads: int | None = None
+    model,
+    images,
+    batch_size: int,
+    duration: float,
+    max_images: int,
+    workers: int = 1,
+    threads: int | None = None,
+    network_batch: int | None = None,
 ) -> tuple[int, float]:
     """Images done and seconds taken by back-to-back ``extract_batch`` calls for about ``duration`` s, with
     ``workers`` threads sharing each batch and ``threads`` torch threads (process-wide, restored after)."""
@@ -78,7 +85,7 @@ def in_process(
         done, start = 0, time.perf_counter()
         while time.perf_counter() - start < duration and done < max_images:
             chunk = [images[(done + i) % len(images)] for i in range(batch_size)]
-            model.extract_batch(chunk, batch_size=batch_size, workers=workers)
+            model.extract_batch(chunk, batch_size=network_batch or batch_size, workers=workers)
             done += batch_size
         return done, time.perf_counter() - start
     finally:
@@ -246,8 +253,8 @@ def main(argv: list[str] | None = None) -> int:
         for r in range(args.rounds):
             done, seconds = in_process(model, images, args.max_batch_size, window, args.max_requests)
             base_done, base_s = base_done + done, base_s + seconds
-            # the server's CPU default: one worker per core, one torch thread each
-            donep, secondsp = in_process(model, images, args.max_batch_size, window, args.max_requests, cores, 1)
+            # the server's CPU default: one image per network call, one worker per core, one torch thread each
+            donep, secondsp = in_process(model, images, args.max_batch_size, window, args.max_requests, cores, 1, 1)
             par_done, par_s = par_done + donep, par_s + secondsp
             done1, seconds1 = in_process(model, images, 1, window, args.max_requests)
             single_done, single_s = single_done + done1, single_s + seconds1
@@ -267,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
         figures["http_batching_on"] = {**on, "mean_batch_size": batch_histogram(on_server.url)}
         figures["http_batching_off"] = off
         print(f"in-process extract_batch(batch_size={args.max_batch_size}): {base:.2f} images/s")
-        print(f"in-process extract_batch(batch_size={args.max_batch_size}, workers={cores}, 1 thread each): "
+        print(f"in-process extract_batch({args.max_batch_size} images, 1 per call, {cores} workers x 1 thread): "
               f"{par:.2f} images/s")  # fmt: skip
         print(f"in-process extract_batch(batch_size=1): {single:.2f} images/s")
         print(f"HTTP {args.clients} clients, batching on : {json.dumps(figures['http_batching_on'])}")

@@ -76,6 +76,7 @@ class Runtime:
         self.state = "starting"  # starting -> warming up -> ready | failed: ... -> shutting down
         self.model_info: dict[str, Any] = {}
         self.inference_workers = 1
+        self.network_batch_size: int | None = None
         self._threads_before = 0
 
     # ----------------------------------------------------------------------------------------------- lifecycle
@@ -90,8 +91,10 @@ class Runtime:
         cores = self._threads_before
         if self.model.device.type == "cuda":
             self.inference_workers = s.inference_workers or 1
-        else:
+            self.network_batch_size = s.network_batch_size or s.max_batch_size
+        else:  # measured on 2 cores: 1 image per call x 1 worker per core = 4.6x a batch of 8 over 2 intra-op threads
             self.inference_workers = s.inference_workers or cores
+            self.network_batch_size = s.network_batch_size or 1
         threads = s.torch_threads or max(1, cores // self.inference_workers)
         torch.set_num_threads(threads)
         if s.precision == "float16" and self.model.device.type != "cuda":
@@ -178,7 +181,7 @@ class Runtime:
         return pipeline.prepare(self.model, image, config)
 
     def _predict(self, items: list[pipeline.Prepared]):
-        return pipeline.predict(self.model, items, self.inference_workers)
+        return pipeline.predict(self.model, items, self.inference_workers, self.network_batch_size)
 
     async def extract(
         self, data: bytes, content_type: str | None, config: ExtractConfig, deadline: float

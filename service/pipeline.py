@@ -35,9 +35,15 @@ def prepare(model: glfeat.GLFeat, image: np.ndarray, config: ExtractConfig) -> P
     return model.prepare(image, config)
 
 
-def predict(model: glfeat.GLFeat, items: list[Prepared], workers: int = 1) -> list[Features]:
-    """Features (numpy) of a batch; each equals ``model.extract`` of that image alone with its own options."""
-    return [f.numpy() for f in model.extract_prepared(items, workers=workers)]
+def predict(
+    model: glfeat.GLFeat, items: list[Prepared], workers: int = 1, network_batch_size: int | None = None
+) -> list[Features]:
+    """Features (numpy) of a batch; each equals ``model.extract`` of that image alone with its own options.
+
+    The batch runs as network calls of at most ``network_batch_size`` images, ``workers`` of them at once.
+    """
+    out = model.extract_prepared(items, workers=workers, batch_size=network_batch_size)
+    return [f.numpy() for f in out]
 
 
 def to_result(

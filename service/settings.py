@@ -31,6 +31,13 @@ class Settings(BaseSettings):
     torch_threads: int | None = Field(
         None, ge=1, description="torch intra-op CPU threads (default: torch's, divided among the inference workers)"
     )
+    network_batch_size: int | None = Field(
+        None,
+        ge=1,
+        le=256,
+        description="most images per network call within a batch (default: max_batch_size on CUDA, 1 on CPU, "
+        "where batched convolutions are slower per image than one image per worker)",
+    )
     inference_workers: int | None = Field(
         None,
         ge=1,

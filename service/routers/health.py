@@ -57,6 +57,7 @@ async def info(runtime: Annotated[Runtime, Depends(get_runtime)]) -> dict:
             "max_queue": s.max_queue,
             "decode_workers": s.decode_workers,
             "inference_workers": runtime.inference_workers,
+            "network_batch_size": runtime.network_batch_size,
             "torch_threads": torch.get_num_threads(),
         },
         "limits": {
