@@ -4,7 +4,7 @@ Two ways to get the same keypoints and descriptors:
 
 * the dense path (:func:`dense_maps_and_scores`): the network's ``forward`` builds the full 129-channel map, as in
   training; kept as the reference.
-* the fast path (:func:`fast_scores` + :func:`fast_descriptors`): the fusion 1x1 conv is linear and commutes with
+* the fast path (:func:`fast_logits` + :func:`fast_descriptors`): the fusion 1x1 conv is linear and commutes with
   bilinear upsampling, so the head is applied to every level at that level's own resolution. Only the score channel
   is computed densely; the 128 descriptor channels only at the keypoints, by interpolating each level exactly as
   ``align_corners=True`` upsampling followed by bilinear sampling would.
@@ -109,8 +109,8 @@ def pad_batch(images: list[torch.Tensor]) -> torch.Tensor:
     return torch.stack([F.pad(im, (0, pw - im.shape[-1], 0, ph - im.shape[-2])) for im in images])
 
 
-def fast_scores(net: GLFeatNet, levels: list[torch.Tensor]) -> torch.Tensor:
-    """Score map (B, H, W) after the sigmoid, from the head's score row applied at each level's own resolution."""
+def fast_logits(net: GLFeatNet, levels: list[torch.Tensor]) -> torch.Tensor:
+    """Score logits (B, H, W), from the head's score row applied at each level's own resolution."""
     size = levels[0].shape[-2:]
     logit = None
     for level, weight in zip(levels, net.head_weights(), strict=True):
@@ -118,7 +118,12 @@ def fast_scores(net: GLFeatNet, levels: list[torch.Tensor]) -> torch.Tensor:
         if s.shape[-2:] != size:
             s = F.interpolate(s, size=size, mode="bilinear", align_corners=True)
         logit = s if logit is None else logit + s
-    return torch.sigmoid(logit[:, 0])
+    return logit[:, 0]
+
+
+def fast_scores(net: GLFeatNet, levels: list[torch.Tensor]) -> torch.Tensor:
+    """Score map (B, H, W) after the sigmoid (the paper's heatmap S)."""
+    return torch.sigmoid(fast_logits(net, levels))
 
 
 def _bilinear(feat: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
@@ -178,23 +183,23 @@ def dense_descriptors(raw: torch.Tensor, keypoints: torch.Tensor) -> torch.Tenso
     return F.normalize(_bilinear(raw, keypoints), dim=-1)
 
 
-def detect(scores: torch.Tensor, config: ExtractConfig) -> tuple[torch.Tensor, torch.Tensor]:
+def detect(logits: torch.Tensor, config: ExtractConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """Keypoints of one score map: NMS, border removal, threshold, top-k, optional sub-pixel refinement.
 
+    NMS and ranking use the logits: ``sigmoid`` is monotonic, so the order is the same, but in float32 it rounds to
+    exactly 1.0 above a logit of ~16.6, and trained detectors push their best logits there; ranking on the rounded
+    scores would tie whole patches. Threshold, returned scores and the sub-pixel soft-argmax use ``sigmoid(logits)``.
+
     Args:
-        scores: (H, W) score map in [0, 1] of the (unpadded) image.
+        logits: (H, W) score logits of the (unpadded) image.
 
     Returns:
-        keypoints (N, 2) float32 (x, y) in pixels of that map, and their scores (N,), best first.
+        keypoints (N, 2) float32 (x, y) in pixels of that map, and their scores (N,) in [0, 1], best first.
     """
-    h, w = scores.shape
+    h, w = logits.shape
     r = config.nms_radius
-    s = scores.float()
-    if r > 0:
-        peaks = s == _window_max(s, r)
-    else:
-        peaks = torch.ones_like(s, dtype=torch.bool)
-    peaks &= s > config.detection_threshold
+    s = logits.float()
+    peaks = s == _window_max(s, r) if r > 0 else torch.ones_like(s, dtype=torch.bool)
     b = config.remove_borders
     if b > 0:
         peaks[:b] = False
@@ -203,6 +208,9 @@ def detect(scores: torch.Tensor, config: ExtractConfig) -> tuple[torch.Tensor, t
         peaks[:, -b:] = False
     ys, xs = torch.nonzero(peaks, as_tuple=True)
     vals = s[ys, xs]
+    if config.detection_threshold > 0:
+        keep = torch.sigmoid(vals) > config.detection_threshold
+        ys, xs, vals = ys[keep], xs[keep], vals[keep]
     if config.max_keypoints is not None and vals.numel() > config.max_keypoints:
         vals, order = torch.topk(vals, config.max_keypoints)
     else:
@@ -210,10 +218,10 @@ def detect(scores: torch.Tensor, config: ExtractConfig) -> tuple[torch.Tensor, t
     ys, xs = ys[order], xs[order]
     kp = torch.stack([xs, ys], dim=-1).float()
     if config.subpixel and r > 0 and kp.shape[0] > 0:
-        kp = kp + _soft_argmax_offsets(s, xs, ys, r, config.subpixel_temperature)
+        kp = kp + _soft_argmax_offsets(torch.sigmoid(s), xs, ys, r, config.subpixel_temperature)
         kp[:, 0].clamp_(0, w - 1)
         kp[:, 1].clamp_(0, h - 1)
-    return kp, vals
+    return kp, torch.sigmoid(vals)
 
 
 def _window_max(s: torch.Tensor, r: int) -> torch.Tensor:

@@ -194,8 +194,7 @@ class GLFeat(GLFeatNet):
         p = self.prepare(image, cfg)
         with torch.inference_mode(), self._autocast(cfg.precision):
             maps: DenseMaps = self(inf.pad_batch([p.tensor]).contiguous(memory_format=torch.channels_last))
-        scores = torch.sigmoid(maps.logits[0, 0].float())[: p.height, : p.width]
-        kp, sc = inf.detect(scores, cfg)
+        kp, sc = inf.detect(maps.logits[0, 0].float()[: p.height, : p.width], cfg)
         desc = inf.dense_descriptors(maps.descriptors[0].float(), kp)
         return Features(inf.map_to_original(kp, p.scale), sc, desc, p.image_size)
 
@@ -256,10 +255,10 @@ class GLFeat(GLFeatNet):
                 # channels_last halves the encoder's time on CPU (oneDNN) and is neutral on CUDA
                 x = inf.pad_batch([p.tensor for p in items]).contiguous(memory_format=torch.channels_last)
                 levels = self.levels(x)
-            scores = inf.fast_scores(self, levels)
+            logits = inf.fast_logits(self, levels)
             out = []
             for b, p in enumerate(items):
-                kp, sc = inf.detect(scores[b, : p.height, : p.width], p.config)
+                kp, sc = inf.detect(logits[b, : p.height, : p.width], p.config)
                 desc = inf.fast_descriptors(self, levels, b, kp)
                 out.append(Features(inf.map_to_original(kp, p.scale), sc, desc, p.image_size))
         return out

@@ -250,3 +250,18 @@ def test_extract_prepared_per_image_configs_and_workers(alike_model, photo_small
             assert_same_features(f, alike_model.extract(image, config=cfg))
     with pytest.raises(ValueError, match="one padded size"):
         inf.pad_batch([items[0].tensor, items[3].tensor])
+
+
+def test_detect_ranks_on_logits_where_the_sigmoid_saturates():
+    """Logits 20, 25 and 30 all give sigmoid 1.0 in float32; NMS and top-k must still tell them apart."""
+    logits = torch.full((40, 40), -5.0)
+    logits[10, 10], logits[10, 11] = 20.0, 25.0  # one NMS window: only the 25 survives
+    logits[30, 30] = 30.0
+    logits[20, 30] = 2.0
+    cfg = glfeat.ExtractConfig(max_keypoints=2, subpixel=False)
+    kp, scores = inf.detect(logits, cfg)
+    assert kp.tolist() == [[30.0, 30.0], [11.0, 10.0]]
+    assert torch.all(scores == 1.0)
+    kp, scores = inf.detect(logits, cfg.replace(max_keypoints=None, detection_threshold=0.5))
+    assert kp.tolist() == [[30.0, 30.0], [11.0, 10.0], [30.0, 20.0]]
+    np.testing.assert_allclose(scores[-1].item(), 1 / (1 + np.exp(-2.0)), rtol=1e-6)
