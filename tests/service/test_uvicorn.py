@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.resources
 import os
 import signal
 import socket
@@ -15,6 +14,8 @@ from pathlib import Path
 import httpx
 import pytest
 from glfeat_client import wire
+
+import glfeat
 
 from .conftest import WAIT_S, assert_same_features, encode, make_image, sample
 
@@ -72,10 +73,15 @@ def stop(proc: subprocess.Popen) -> int:
 
 
 @pytest.fixture(scope="module")
+def shipped() -> glfeat.GLFeat:
+    """What ``python -m service`` serves by default: the shipped weights."""
+    return glfeat.GLFeat.from_pretrained("default", device="cpu")
+
+
+@pytest.fixture(scope="module")
 def server():
     proc, url = start_server(
-        "--allow-random-weights", "--torch-threads", "1", "--max-batch-size", "4", "--max-delay-ms", "20",
-        "--decode-workers", "2",
+        "--torch-threads", "1", "--max-batch-size", "4", "--max-delay-ms", "20", "--decode-workers", "2",
     )  # fmt: skip
     try:
         wait_until_ready(proc, url)
@@ -86,16 +92,15 @@ def server():
 
 
 @pytest.mark.parametrize("fmt", wire.FORMATS)
-def test_round_trips(server, model, fmt):
+def test_round_trips(server, shipped, fmt):
     _, client = server
     accept = {"accept": fmt}
     assert client.get("/healthz").json() == {"status": "alive"}
     assert client.get("/readyz").json() == {"status": "ready"}
-    assert client.get("/info").json()["model"]["weights"] == "random"
+    assert client.get("/info").json()["model"]["weights"] == shipped.weights_name != "random"
     image = make_image(160, 120, seed=7)
     data = encode(image)
-    # the subprocess serves the same seeded random model as the `model` fixture
-    want = model.extract(image).numpy()
+    want = shipped.extract(image).numpy()
     r = client.post("/extract", content=data, headers={"content-type": "image/png", **accept})
     assert r.status_code == 200 and r.headers["content-type"].startswith(fmt)
     assert_same_features(wire.decode_extract(r.content, fmt), want)
@@ -112,7 +117,7 @@ def test_round_trips(server, model, fmt):
     assert client.get("/openapi.json").status_code == 200
 
 
-def test_concurrent_clients_are_batched(server, model):
+def test_concurrent_clients_are_batched(server, shipped):
     _, client = server
     images = [make_image(160, 120, seed=s) for s in range(8)]
     before = client.get("/metrics").text
@@ -128,7 +133,7 @@ def test_concurrent_clients_are_batched(server, model):
     assert sample(after, "glfeat_batch_size_sum") - sample(before, "glfeat_batch_size_sum") == 8
     assert calls < 8  # at least one network call served several requests
     for r, im in zip(responses, images, strict=True):
-        assert_same_features(wire.decode_extract(r.content), model.extract(im).numpy())
+        assert_same_features(wire.decode_extract(r.content), shipped.extract(im).numpy())
 
 
 def test_errors_over_http(server):
@@ -164,14 +169,12 @@ def test_sigterm_lets_in_flight_requests_finish():
         stop(proc)
 
 
-@pytest.mark.skipif(
-    (importlib.resources.files("glfeat") / "weights" / "glfeat.pth").is_file(), reason="default weights are shipped"
-)
-def test_start_without_weights_fails_with_a_clear_message():
-    proc, _ = start_server(env={"GLFEAT_ALLOW_RANDOM_WEIGHTS": "0"})
+def test_start_without_weights_fails_with_a_clear_message(tmp_path):
+    missing = tmp_path / "no-such-weights.pth"
+    proc, _ = start_server(env={"GLFEAT_ALLOW_RANDOM_WEIGHTS": "0", "GLFEAT_WEIGHTS": str(missing)})
     try:
         _, err = proc.communicate(timeout=WAIT_S)
     finally:
         stop(proc)
     assert proc.returncode == 2
-    assert b"GLFEAT_ALLOW_RANDOM_WEIGHTS=1" in err and b"GLFEAT_WEIGHTS" in err
+    assert str(missing).encode() in err and b"GLFEAT_WEIGHTS" in err
