@@ -1,0 +1,48 @@
+"""The paper's Table I (GEM ablation) on the homography sequences, every model measured in this one run.
+
+    python bench/ablation_gem.py --wo-gem runs/glfeat-wo-gem-alike/export.pth [--with-gem glfeat/weights/glfeat.pth]
+
+Rows: GLFeat with GEM (default: the shipped weights), GLFeat w.o. GEM trained on the same schedule, and ALIKE-N
+(GEM off, its published weights: the common start of both). Columns: Rep, MS, MMA@3, MHA@3, parameters (M).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+import glfeat
+from glfeat.data import data_root, weights_root
+from glfeat.evaluation import evaluate_hpatches, from_model
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--with-gem", default="default", help="checkpoint of GLFeat with GEM (default: shipped)")
+    ap.add_argument("--wo-gem", required=True, help="checkpoint of the w.o. GEM variant")
+    ap.add_argument("--root", default=str(data_root() / "homography"))
+    ap.add_argument("--threshold", type=float, default=3.0)
+    ap.add_argument("--max-keypoints", type=int, default=5000)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    models = {
+        "w. GEM": glfeat.GLFeat.from_pretrained(args.with_gem, device="cpu"),
+        "w.o. GEM": glfeat.GLFeat.from_pretrained(args.wo_gem, device="cpu"),
+        "ALIKE-N (start)": glfeat.GLFeat.from_pretrained(weights_root() / "alike-n" / "alike-n.pth", device="cpu"),
+    }
+    extractors = {name: from_model(name, m, args.max_keypoints) for name, m in models.items()}
+    res = evaluate_hpatches(args.root, extractors, threshold=args.threshold)
+    t = args.threshold
+    print(f"HPatches protocol on {args.root}, {args.threshold:g} px, up to {args.max_keypoints} keypoints")
+    print(f"{'method':<18}{'gem':>5}{'Rep':>8}{'MS':>8}{f'MMA@{t:g}':>9}{f'MHA@{t:g}':>9}{'Params (M)':>12}")
+    for name, m in models.items():
+        o = res["methods"][name]["overall"]
+        params = glfeat.count_parameters(m) / 1e6
+        print(f"{name:<18}{m.config.gem!s:>5}{o['Rep']:>8.4f}{o['MS']:>8.4f}{o['MMA@t']:>9.2%}{o['MHA@t']:>9.2%}"
+              f"{params:>12.4f}")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
