@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml clients/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q "$(TORCH)"
-	$(BIN)/python -m pip install -q -e clients/ -e ".[test]"
+	$(BIN)/python -m pip install -q -e "clients/[sfm]" -e ".[test]"
 	touch $(STAMP)
 
 install: $(STAMP)

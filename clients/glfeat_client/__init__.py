@@ -1,11 +1,62 @@
-"""Client side of the GLFeat feature-extraction service.
+"""Client side of the GLFeat feature-extraction service (numpy, httpx, msgpack, h5py, Pillow; no torch).
 
-For now this package holds the versioned wire format (:mod:`glfeat_client.wire`), which the service imports too; the
-HTTP client library comes later.
+* :class:`GLFeatClient` / :class:`AsyncGLFeatClient`: ``extract``, ``extract_batch``, ``extract_many`` (folders into
+  an hloc ``features.h5``, resumable), ``match``, ``info``, ``health``; retries with backoff, several servers.
+* :mod:`glfeat_client.wire`: the versioned wire format, which the service imports too.
+* :mod:`glfeat_client.hloc`: ``features.h5``, pairs files and ``matches.h5`` as hloc writes them.
+* :mod:`glfeat_client.sfm`: a COLMAP database and reconstruction with pycolmap (extra ``sfm``), and localization
+  of new images against it.
+* ``glfeat-client`` (:mod:`glfeat_client.cli`): the same from the shell.
+
+The names below are imported on first use, so ``from glfeat_client import wire`` (what the service does) loads
+numpy and msgpack only.
 """
 
-from .wire import WIRE_VERSION, ExtractResult, MatchResult, WireError
+from __future__ import annotations
+
+import importlib
 
 __version__ = "0.1.0"
 
-__all__ = ["WIRE_VERSION", "ExtractResult", "MatchResult", "WireError", "__version__"]
+_EXPORTS = {
+    "wire": ("wire", None),
+    "WIRE_VERSION": ("wire", "WIRE_VERSION"),
+    "ExtractResult": ("wire", "ExtractResult"),
+    "MatchResult": ("wire", "MatchResult"),
+    "WireError": ("wire", "WireError"),
+    "ExtractOptions": ("options", "ExtractOptions"),
+    "MatchOptions": ("options", "MatchOptions"),
+    "GLFeatClient": ("client", "GLFeatClient"),
+    "AsyncGLFeatClient": ("client", "AsyncGLFeatClient"),
+    "Features": ("client", "Features"),
+    "RetryPolicy": ("client", "RetryPolicy"),
+    "NO_RETRY": ("client", "NO_RETRY"),
+    "ServerPool": ("client", "ServerPool"),
+    "ExtractReport": ("batch", "ExtractReport"),
+    "GLFeatError": ("errors", "GLFeatError"),
+    "TransportError": ("errors", "TransportError"),
+    "ResponseError": ("errors", "ResponseError"),
+    "ServiceError": ("errors", "ServiceError"),
+    "BadRequest": ("errors", "BadRequest"),
+    "PayloadTooLarge": ("errors", "PayloadTooLarge"),
+    "UnsupportedMediaType": ("errors", "UnsupportedMediaType"),
+    "InvalidRequest": ("errors", "InvalidRequest"),
+    "ServiceUnavailable": ("errors", "ServiceUnavailable"),
+    "DeadlineExceeded": ("errors", "DeadlineExceeded"),
+}
+
+__all__ = sorted([*_EXPORTS, "__version__"])
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'glfeat_client' has no attribute {name!r}")
+    module, attr = _EXPORTS[name]
+    mod = importlib.import_module(f".{module}", __name__)
+    value = mod if attr is None else getattr(mod, attr)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return __all__

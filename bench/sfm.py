@@ -1,0 +1,289 @@
+"""SfM on the Strecha scenes: GLFeat through the service against COLMAP's own SIFT pipeline, in one run.
+
+For each scene (``posed/strecha/<scene>``):
+
+* **GLFeat**: ``glfeat_client.sfm.run_sfm`` — images -> service ``/extract`` -> features.h5 -> exhaustive pairs ->
+  service ``/match`` -> COLMAP database -> pycolmap geometric verification -> incremental mapping;
+* **SIFT**: ``pycolmap.extract_features`` + ``pycolmap.match_exhaustive`` + ``pycolmap.incremental_mapping``;
+
+both with one shared SIMPLE_RADIAL camera (the scenes are one camera each), the same COLMAP thread count and the
+images as they are (1024 x 683). Reported: registered images, mean track length, mean reprojection error (px),
+median camera-centre error against the laser-scan ground truth after a similarity (Umeyama) alignment of the
+registered centres (scene units), and the end-to-end wall time (GLFeat: with the server already up and warm).
+The "robust" column fits the alignment again without the cameras more than 3x the median error and 5% of the
+scene's camera spread off, and counts them as misplaced (one misregistered image pulls a least-squares alignment
+and so every error). Then the localization of a held-out image (the middle one) against a GLFeat reconstruction of
+the others: centre error after the robust alignment of the references, rotation error, inliers.
+
+    .venv/bin/python bench/sfm.py                        # starts a local server (shipped weights, else ALIKE-N)
+    .venv/bin/python bench/sfm.py --url http://127.0.0.1:8000 --scenes Herz-Jesus-P8 --json sfm.json
+    .venv/bin/python bench/sfm.py --weights /path/to/checkpoint.pth --max-keypoints 8192
+
+The criterion of the issue: GLFeat registers every image, as SIFT does, with a median centre error at most 1.2x
+SIFT's (the ``ok`` column).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib.resources
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from glfeat_client import ExtractOptions, GLFeatClient, MatchOptions, sfm  # noqa: E402
+
+from glfeat.data import data_root, weights_root  # noqa: E402
+from glfeat.evaluation.pose import find_scenes, load_scene  # noqa: E402
+
+CRITERION = 1.2
+
+
+# ------------------------------------------------------------------------------------------------------ server
+def default_weights() -> str:
+    """The shipped default weights when this build has them, else the ALIKE-N checkpoint of the shared folder."""
+    shipped = importlib.resources.files("glfeat") / "weights" / "glfeat.pth"
+    if shipped.is_file():
+        return "default"
+    alike = weights_root() / "alike-n" / "alike-n.pth"
+    if alike.is_file():
+        return str(alike)
+    raise SystemExit("no weights: the default ones are not shipped and no ALIKE-N checkpoint; pass --weights or --url")
+
+
+@contextlib.contextmanager
+def local_server(weights: str, threads: int, log: Path):
+    """``python -m service`` on a free loopback port, until the block ends."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "GLFEAT_WEIGHTS": weights, "GLFEAT_TORCH_THREADS": str(threads)}
+    with open(log, "wb") as out:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "service", "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
+            cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+        url = f"http://127.0.0.1:{port}"
+        try:
+            with GLFeatClient(url) as c:
+                end = time.monotonic() + 300
+                while c.health()[url] != "ready":
+                    if proc.poll() is not None or time.monotonic() > end:
+                        raise SystemExit(f"the server did not start: {log.read_text()[-2000:]}")
+                    time.sleep(0.2)
+            yield url
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(60)
+
+
+# ------------------------------------------------------------------------------------------------------ metrics
+def robust_alignment(centres: dict, reference: dict, rounds: int = 5, far: float = 0.05):
+    """The similarity fitted again without the cameras that are far off (error above 3x the median and above
+    ``far`` x the diameter of the reference centres): one misplaced image pulls a least-squares alignment, and with
+    it every other error. Returns (errors, transform, misplaced names)."""
+    keep = sorted(set(centres) & set(reference))
+    ref = np.array([reference[n] for n in keep])
+    diameter = float(np.linalg.norm(ref.max(0) - ref.min(0)))
+    for _ in range(rounds):
+        _, transform = sfm.centre_errors({n: centres[n] for n in keep}, reference)
+        s, rot, t = transform
+        errors = {n: float(np.linalg.norm(s * rot @ centres[n] + t - reference[n])) for n in centres}
+        limit = max(3.0 * np.median([errors[n] for n in keep]), far * diameter)
+        inliers = sorted(n for n in centres if errors[n] <= limit)
+        if inliers == keep or len(inliers) < 3:
+            break
+        keep = inliers
+    return errors, transform, sorted(set(centres) - set(keep))
+
+
+def evaluate(rec, gt: dict) -> dict:
+    if rec is None:
+        return {"registered": 0}
+    stats = sfm.model_stats(rec)
+    centres = sfm.model_centres(rec)
+    if len(centres) >= 3:
+        reference = {n: c.C for n, c in gt.items()}
+        errors, _ = sfm.centre_errors(centres, reference)
+        stats["median_centre_error"] = float(np.median(list(errors.values())))
+        robust, _, outliers = robust_alignment(centres, reference)
+        stats["median_centre_error_robust"] = float(np.median(list(robust.values())))
+        stats["misplaced"] = outliers
+    return stats
+
+
+def sift_pipeline(images: Path, work: Path, threads: int) -> tuple[object, float]:
+    """COLMAP's own pipeline with its defaults (SIFT, exhaustive matching with verification, incremental mapping)."""
+    db = work / "database.db"
+    start = time.perf_counter()
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "SIMPLE_RADIAL"
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = threads
+    pycolmap.extract_features(
+        db, images, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+        extraction_options=extraction, device=pycolmap.Device.cpu,
+    )  # fmt: skip
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = threads
+    pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.num_threads = threads
+    opts.random_seed = 0
+    models = pycolmap.incremental_mapping(db, images, work / "sparse", opts)
+    wall = time.perf_counter() - start
+    rec = max(models.values(), key=lambda r: r.num_reg_images()) if models else None
+    return rec, wall
+
+
+def rotation_error_deg(cam_from_world, align_rot: np.ndarray, gt_r: np.ndarray) -> float:
+    """Angle between the estimated camera-from-world rotation, in the ground-truth frame, and the truth (R^T)."""
+    r = np.asarray(cam_from_world.rotation.matrix()) @ align_rot.T
+    return float(np.degrees(np.arccos(np.clip((np.trace(r @ gt_r) - 1) / 2, -1, 1))))
+
+
+# --------------------------------------------------------------------------------------------------------- main
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--root", type=Path, help="folder of scenes (default: $GLFEAT_DATA/posed/strecha)")
+    parser.add_argument("--scenes", nargs="*", help="scene names (default: all)")
+    parser.add_argument("--url", action="append", help="use these servers instead of starting one")
+    parser.add_argument("--weights", help="weights of the local server (default: shipped, else ALIKE-N)")
+    parser.add_argument("--max-keypoints", type=int, default=4096)
+    parser.add_argument("--resize", type=int, help="network long edge (default: the images as they are)")
+    parser.add_argument("--ratio", type=float, help="ratio test of the GLFeat matcher (default: mutual NN only)")
+    parser.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="COLMAP (and local torch) threads")
+    parser.add_argument("--work", type=Path, help="keep the outputs here (default: a temporary folder)")
+    parser.add_argument("--json", type=Path, help="write the results here")
+    parser.add_argument("--no-localize", dest="localize", action="store_false")
+    args = parser.parse_args(argv)
+    pycolmap.logging.minloglevel = pycolmap.logging.WARNING
+
+    root = args.root or data_root() / "posed" / "strecha"
+    scenes = find_scenes(root, args.scenes)
+    work = args.work or Path(tempfile.mkdtemp(prefix="glfeat-bench-sfm-"))
+    work.mkdir(parents=True, exist_ok=True)
+    options = ExtractOptions(max_keypoints=args.max_keypoints, resize=args.resize)
+    match_options = MatchOptions(ratio=args.ratio)
+
+    with contextlib.ExitStack() as stack:
+        urls = args.url or [stack.enter_context(local_server(args.weights or default_weights(), args.threads,
+                                                             work / "server.log"))]  # fmt: skip
+        client = stack.enter_context(GLFeatClient(urls, timeout=300))
+        info = client.info()
+        header = {
+            "weights": info["model"]["weights"],
+            "device": info["device"],
+            "options": {"max_keypoints": args.max_keypoints, "resize": args.resize, "ratio": args.ratio},
+            "threads": args.threads,
+            "pycolmap": pycolmap.__version__,
+        }
+        print(json.dumps(header))
+        rows = []
+        for scene in scenes:
+            gt = {name: cam for name, _, cam in load_scene(scene)}
+            images = scene / "images"
+            out = work / scene.name
+            shutil.rmtree(out, ignore_errors=True)
+            g = sfm.run_sfm(
+                client, images, out / "glfeat", options=options, match_options=match_options, camera_mode="single",
+                num_threads=args.threads, progress=False,
+            )  # fmt: skip
+            (out / "sift").mkdir(parents=True)
+            sift_rec, sift_wall = sift_pipeline(images, out / "sift", args.threads)
+            row = {
+                "scene": scene.name,
+                "images": len(gt),
+                "glfeat": {**evaluate(g.reconstruction, gt), "wall_s": g.timings["total"], "steps_s": g.timings},
+                "sift": {**evaluate(sift_rec, gt), "wall_s": sift_wall},
+            }
+            if args.localize:
+                row["localization"] = localize_held_out(client, scene, gt, out / "held_out", options, match_options,
+                                                        args.threads)  # fmt: skip
+            gl, si = row["glfeat"], row["sift"]
+            row["ok"] = bool(
+                gl["registered"] == len(gt) == si["registered"]
+                and gl.get("median_centre_error", np.inf) <= CRITERION * si.get("median_centre_error", 0.0)
+            )
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    print_table(header, rows)
+    if args.json:
+        args.json.write_text(json.dumps({"header": header, "scenes": rows}, indent=2))
+    return 0 if all(r["ok"] for r in rows) else 1
+
+
+def localize_held_out(client, scene: Path, gt: dict, out: Path, options, match_options, threads: int) -> dict:
+    names = sorted(gt)
+    held = names[len(names) // 2]
+    refs = [n for n in names if n != held]
+    result = sfm.run_sfm(
+        client, scene / "images", out, names=refs, options=options, match_options=match_options,
+        camera_mode="single", num_threads=threads, progress=False,
+    )  # fmt: skip
+    if result.reconstruction is None:
+        return {"image": held, "success": False, "reason": "no reference model"}
+    loc = sfm.localize(scene / "images" / held, result.reconstruction, result.features, client=client)
+    entry = {"image": held, "success": loc.success, "inliers": loc.num_inliers,
+             "correspondences": loc.num_correspondences, "references_registered": len(result.registered)}  # fmt: skip
+    if loc.success:
+        centres = sfm.model_centres(result.reconstruction)
+        _, (s, rot, t), _ = robust_alignment(centres, {n: gt[n].C for n in centres})
+        entry["centre_error"] = float(np.linalg.norm(s * rot @ loc.centre + t - gt[held].C))
+        entry["rotation_error_deg"] = rotation_error_deg(loc.cam_from_world, rot, gt[held].R)
+    return entry
+
+
+def print_table(header: dict, rows: list[dict]) -> None:
+    print(f"\nweights {header['weights']} on {header['device']}, {header['options']}, {header['threads']} threads, "
+          f"pycolmap {header['pycolmap']}\n")  # fmt: skip
+    print("| scene | method | registered | mean track length | mean reproj. error (px) | median centre error | "
+          "robust: median / misplaced | wall (s) | ok |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        for method in ("glfeat", "sift"):
+            m = r[method]
+            err = m.get("median_centre_error")
+            print(
+                f"| {r['scene']} | {'GLFeat (service)' if method == 'glfeat' else 'COLMAP SIFT'} | "
+                f"{m['registered']}/{r['images']} | {m.get('mean_track_length', float('nan')):.2f} | "
+                f"{m.get('mean_reprojection_error', float('nan')):.3f} | "
+                f"{'-' if err is None else f'{err:.4f}'} | "
+                f"{m.get('median_centre_error_robust', float('nan')):.4f} / {len(m.get('misplaced', []))} | "
+                f"{m['wall_s']:.1f} | "
+                f"{('yes' if r['ok'] else 'NO') if method == 'glfeat' else ''} |"
+            )
+    if any("localization" in r for r in rows):
+        print("\n| scene | held-out image | localized | inliers | centre error | rotation error (deg) |")
+        print("|---|---|---|---|---|---|")
+        for r in rows:
+            loc = r.get("localization")
+            if loc is None:
+                continue
+            ce, re = loc.get("centre_error"), loc.get("rotation_error_deg")
+            print(
+                f"| {r['scene']} | {loc['image']} | {'yes' if loc['success'] else 'no'} | {loc.get('inliers', 0)} | "
+                f"{'-' if ce is None else f'{ce:.4f}'} | {'-' if re is None else f'{re:.3f}'} |"
+            )
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,254 @@
+"""Fixtures of the client tests: a real service process (``python -m service``, ALIKE-N weights) on a loopback port,
+real images from the data root, and a real loopback HTTP proxy that can answer 503 before forwarding.
+
+The session server runs one image per network call (``--max-batch-size 1``) with one torch thread: batched
+convolutions round differently from single ones (1e-5 px), and the resume tests compare files bit for bit.
+"""
+
+from __future__ import annotations
+
+import http.server
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from glfeat.data import data_root, weights_root
+
+ROOT = Path(__file__).resolve().parents[2]
+#: Every bounded wait here gives up after this long: a hang fails instead of blocking CI.
+WAIT_S = 120.0
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ServerProcess:
+    """A ``python -m service`` subprocess on a free loopback port; stopped with SIGTERM (then SIGKILL)."""
+
+    def __init__(self, weights: Path, *flags: str, log: Path):
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        env = {
+            **os.environ,
+            "PYTHONPATH": str(ROOT),
+            "GLFEAT_WEIGHTS": str(weights),
+            "GLFEAT_TORCH_THREADS": "1",
+            "GLFEAT_DECODE_WORKERS": "1",
+        }
+        cmd = [sys.executable, "-m", "service", "--host", "127.0.0.1", "--port", str(self.port)]
+        self.log = log
+        self._log_file = open(log, "wb")  # noqa: SIM115 - closed in stop()
+        self.proc = subprocess.Popen(
+            [*cmd, "--log-level", "warning", *flags], cwd=ROOT, env=env, stdout=self._log_file, stderr=subprocess.STDOUT
+        )
+
+    def wait_ready(self) -> None:
+        end = time.monotonic() + WAIT_S
+        while time.monotonic() < end:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited with {self.proc.returncode}: {self.log.read_text()[-2000:]}")
+            try:
+                if httpx.get(self.url + "/readyz", timeout=2.0).status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            time.sleep(0.1)
+        raise RuntimeError(f"server not ready after {WAIT_S} s: {self.log.read_text()[-2000:]}")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(30)
+        self._log_file.close()
+
+
+@pytest.fixture
+def dead_url() -> str:
+    """A loopback URL where nothing listens (connection refused)."""
+    return f"http://127.0.0.1:{free_port()}"
+
+
+@pytest.fixture(scope="session")
+def weights() -> Path:
+    path = weights_root() / "alike-n" / "alike-n.pth"
+    if not path.is_file():
+        pytest.skip(f"ALIKE-N checkpoint not found at {path} (set GLFEAT_SHARED_WEIGHTS)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def data() -> Path:
+    root = data_root()
+    if not (root / "posed" / "strecha").is_dir() or not (root / "photos" / "bsds500" / "val").is_dir():
+        pytest.skip(f"real data not found at {root} (set GLFEAT_DATA)")
+    return root
+
+
+@pytest.fixture(scope="session")
+def start_server(weights, tmp_path_factory):
+    """A factory of extra real servers (flags of ``glfeat serve``), all stopped at the end of the session."""
+    started: list[ServerProcess] = []
+
+    def start(*flags: str) -> ServerProcess:
+        log = tmp_path_factory.mktemp("server") / "server.log"
+        server = ServerProcess(weights, *flags, log=log)
+        started.append(server)
+        server.wait_ready()
+        return server
+
+    yield start
+    for server in started:
+        server.stop()
+
+
+@pytest.fixture(scope="session")
+def server(start_server) -> ServerProcess:
+    return start_server("--max-batch-size", "1")
+
+
+@pytest.fixture(scope="session")
+def url(server) -> str:
+    return server.url
+
+
+@pytest.fixture
+def client(url):
+    from glfeat_client import GLFeatClient
+
+    with GLFeatClient(url) as c:
+        yield c
+
+
+@pytest.fixture(scope="session")
+def photos(data) -> list[Path]:
+    """Twelve real 481x321 / 321x481 photographs."""
+    return sorted((data / "photos" / "bsds500" / "val").glob("*.jpg"))[:12]
+
+
+@pytest.fixture(scope="session")
+def photo_dir(photos, tmp_path_factory) -> Path:
+    """A folder of real photos, three of them in a sub-folder (names like ``sub/x.jpg``)."""
+    folder = tmp_path_factory.mktemp("photos")
+    (folder / "sub").mkdir()
+    for i, p in enumerate(photos):
+        shutil.copy(p, folder / ("sub" if i % 4 == 3 else "") / p.name)
+    return folder
+
+
+@pytest.fixture(scope="session")
+def strecha(data) -> Path:
+    return data / "posed" / "strecha"
+
+
+# --------------------------------------------------------------------------------------------------- proxy
+class Proxy:
+    """A real HTTP server on loopback in front of ``upstream``: it answers 503 with ``Retry-After`` to the first
+    ``fail_first`` requests, then forwards each request and relays the answer. ``log`` lists (path, status)."""
+
+    def __init__(self, upstream: str, fail_first: int = 0, retry_after: str = "1"):
+        self.upstream, self.fail_first, self.retry_after = upstream, fail_first, retry_after
+        self.log: list[tuple[str, int]] = []
+        self.lock = threading.Lock()
+        self.http = httpx.Client(timeout=WAIT_S, trust_env=False)
+        proxy = self
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def log_message(self, *args):  # quiet
+                pass
+
+            def _any(self):
+                body = self.rfile.read(int(self.headers.get("content-length") or 0))
+                with proxy.lock:
+                    refuse = len(proxy.log) < proxy.fail_first
+                    proxy.log.append((self.path.split("?")[0], 503 if refuse else 0))
+                    index = len(proxy.log) - 1
+                if refuse:
+                    payload = json.dumps({"detail": "queue full (proxy)", "status": 503}).encode()
+                    self.send_response(503)
+                    self.send_header("Retry-After", proxy.retry_after)
+                    self.send_header("Content-Type", "application/json")
+                    self.send_header("Content-Length", str(len(payload)))
+                    self.end_headers()
+                    self.wfile.write(payload)
+                    return
+                headers = {k: v for k, v in self.headers.items() if k.lower() in ("content-type", "accept")}
+                r = proxy.http.request(self.command, proxy.upstream + self.path, content=body, headers=headers)
+                with proxy.lock:
+                    proxy.log[index] = (proxy.log[index][0], r.status_code)
+                self.send_response(r.status_code)
+                for key in ("content-type", "retry-after", "x-glfeat-wire-version"):
+                    if key in r.headers:
+                        self.send_header(key, r.headers[key])
+                self.send_header("Content-Length", str(len(r.content)))
+                self.end_headers()
+                self.wfile.write(r.content)
+
+            do_GET = do_POST = _any
+
+        self.server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.server.daemon_threads = True
+        self.url = f"http://127.0.0.1:{self.server.server_address[1]}"
+        self.thread = threading.Thread(target=self.server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
+        self.thread.start()
+
+    def requests(self, path: str | None = None) -> list[tuple[str, int]]:
+        with self.lock:
+            return [e for e in self.log if path is None or e[0] == path]
+
+    def close(self):
+        self.server.shutdown()
+        self.server.server_close()
+        self.http.close()
+
+
+@pytest.fixture
+def make_proxy():
+    proxies: list[Proxy] = []
+
+    def make(upstream: str, fail_first: int = 0, retry_after: str = "1") -> Proxy:
+        p = Proxy(upstream, fail_first, retry_after)
+        proxies.append(p)
+        return p
+
+    yield make
+    for p in proxies:
+        p.close()
+
+
+@pytest.fixture(scope="session")
+def cli():
+    """Run ``glfeat-client ARGS`` (the installed console script) and return the CompletedProcess."""
+
+    script = Path(sys.executable).with_name("glfeat-client")
+    command = [str(script)] if script.is_file() else [sys.executable, "-m", "glfeat_client.cli"]
+
+    def run(*args: str, timeout: float = WAIT_S) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [*command, *map(str, args)],
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            cwd=ROOT,
+        )
+
+    run.command = command
+    return run
