@@ -13,6 +13,7 @@ import shlex
 import shutil
 import subprocess
 import sys
+import tomllib
 import zipfile
 from pathlib import Path
 
@@ -258,11 +259,16 @@ def test_image_requirements_cover_the_runtime_imports():
         *sorted((REPO / "glfeat").glob("*.py")),  # the package's top level: what the service imports
         *sorted((REPO / "clients" / "glfeat_client").rglob("*.py")),
     ]
+    # the client's optional extras (e.g. `sfm` = pycolmap for `glfeat-client sfm`) are client-side tools, imported
+    # only inside the functions that need them; the image does not install them
+    client_meta = tomllib.loads((REPO / "clients" / "pyproject.toml").read_text())["project"]
+    optional = {deps.requirement_name(r) for extra in client_meta.get("optional-dependencies", {}).values()
+                for r in extra}  # fmt: skip
     distributions = importlib.metadata.packages_distributions()
     missing = {}
     for module, where in _third_party_imports(served).items():
         names = {deps.requirement_name(d) for d in distributions.get(module, [module])}
-        if not names & installed:
+        if not names & installed and not (names & optional and where.startswith("clients/")):
             missing[module] = f"{where} (distribution {sorted(names)})"
     assert not missing, f"imported by the served code but not a requirement in pyproject.toml: {missing}"
 
