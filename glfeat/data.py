@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 ENV_VAR = "GLFEAT_DATA"
@@ -26,3 +27,25 @@ def weights_root() -> Path:
     as ALIKE-N, used by tests and as a training start; never shipped)."""
     env = os.environ.get("GLFEAT_SHARED_WEIGHTS")
     return Path(env).expanduser() if env else _beside_checkout("weights")
+
+
+def select_folders(
+    root: Path, is_item: Callable[[Path], bool], names: Iterable[str] | None, what: str, layout: str
+) -> list[Path]:
+    """The ``what`` folders under ``root`` (sorted), or ``root`` itself if it is one; only ``names`` if given.
+
+    Raises:
+        ValueError: no such folder under ``root`` (``layout`` says what one looks like), or a requested name is
+            absent (the message lists the available ones).
+    """
+    folders = [root] if is_item(root) else sorted((p for p in root.iterdir() if is_item(p)), key=str)
+    if not folders:
+        raise ValueError(f"no {what} ({layout}) under {root}")
+    if names is None:
+        return folders
+    names = list(names)
+    by_name = {f.name: f for f in folders}
+    missing = [n for n in names if n not in by_name]
+    if missing:
+        raise ValueError(f"{what} {missing} not found under {root}; available: {sorted(by_name)}")
+    return [by_name[n] for n in names]

@@ -41,6 +41,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..data import select_folders
 from ..features import Features
 from ..match import verify_geometry
 from .baselines import Extractor, limit_keypoints, normalise_extractors
@@ -317,16 +318,9 @@ def find_sequences(root: str | Path, names: Iterable[str] | None = None) -> list
     root = Path(root)
     if not root.is_dir():
         raise ValueError(f"HPatches root {root} is not a folder")
-    folders = [root] if _is_sequence(root) else sorted((p for p in root.iterdir() if _is_sequence(p)), key=str)
-    if not folders:
-        raise ValueError(f"no HPatches sequences (folders with images 1..6 and H_1_k files) under {root}")
-    if names is not None:
-        names = list(names)
-        by_name = {f.name: f for f in folders}
-        missing = [n for n in names if n not in by_name]
-        if missing:
-            raise ValueError(f"sequences {missing} not found under {root}; available: {sorted(by_name)}")
-        folders = [by_name[n] for n in names]
+    folders = select_folders(
+        root, _is_sequence, names, "HPatches sequences", "folders with images 1..6 and H_1_k files"
+    )
     return [load_sequence(f) for f in folders]
 
 

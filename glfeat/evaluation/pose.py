@@ -35,6 +35,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..data import select_folders
 from .baselines import Extractor, limit_keypoints, normalise_extractors
 from .hpatches import _table, read_image
 
@@ -101,16 +102,7 @@ def find_scenes(root: str | Path, names: Iterable[str] | None = None) -> list[Pa
     def is_scene(p: Path) -> bool:
         return (p / "images").is_dir() and (p / "gt_dense_cameras").is_dir()
 
-    scenes = [root] if is_scene(root) else sorted((p for p in root.iterdir() if is_scene(p)), key=str)
-    if not scenes:
-        raise ValueError(f"no posed scenes (folders with images/ and gt_dense_cameras/) under {root}")
-    if names is not None:
-        names = list(names)
-        by_name = {s.name: s for s in scenes}
-        missing = [n for n in names if n not in by_name]
-        if missing:
-            raise ValueError(f"scenes {missing} not found under {root}; available: {sorted(by_name)}")
-        scenes = [by_name[n] for n in names]
+    scenes = select_folders(root, is_scene, names, "posed scenes", "folders with images/ and gt_dense_cameras/")
     return scenes
 
 
