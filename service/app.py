@@ -77,6 +77,7 @@ class Runtime:
         self.model_info: dict[str, Any] = {}
         self.inference_workers = 1
         self.network_batch_size: int | None = None
+        self.torch_threads = 0
         self._threads_before = 0
 
     # ----------------------------------------------------------------------------------------------- lifecycle
@@ -96,7 +97,8 @@ class Runtime:
             self.inference_workers = s.inference_workers or cores
             self.network_batch_size = s.network_batch_size or 1
         threads = s.torch_threads or max(1, cores // self.inference_workers)
-        torch.set_num_threads(threads)
+        torch.set_num_threads(threads)  # applies to every thread's first parallel region from now on
+        self.torch_threads = threads
         if s.precision == "float16" and self.model.device.type != "cuda":
             raise StartupError("precision float16 needs a CUDA device; use bfloat16 or float32 on CPU")
         self.model_info = {"name": "glfeat", "weights": self.model.weights_name, "version": glfeat.__version__}

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from typing import Annotated
 
-import torch
 from fastapi import APIRouter, Depends, Response
 from fastapi.responses import JSONResponse
 from glfeat_client import wire
@@ -58,7 +57,7 @@ async def info(runtime: Annotated[Runtime, Depends(get_runtime)]) -> dict:
             "decode_workers": s.decode_workers,
             "inference_workers": runtime.inference_workers,
             "network_batch_size": runtime.network_batch_size,
-            "torch_threads": torch.get_num_threads(),
+            "torch_threads": runtime.torch_threads,
         },
         "limits": {
             "request_timeout_s": s.request_timeout_s,
