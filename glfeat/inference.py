@@ -82,12 +82,19 @@ def resize_long_edge(image: torch.Tensor, long_edge: int | None) -> tuple[torch.
         the resized image and the scale ``(sx, sy)`` from resized pixels to original pixels.
     """
     h, w = image.shape[-2:]
-    if long_edge is None or max(h, w) == long_edge:
+    nh, nw = resized_size(h, w, long_edge)
+    if (nh, nw) == (h, w):
         return image, (1.0, 1.0)
-    s = long_edge / max(h, w)
-    nh, nw = max(1, round(h * s)), max(1, round(w * s))
     out = F.interpolate(image[None], size=(nh, nw), mode="bilinear", align_corners=False, antialias=True)[0]
     return out.clamp_(0.0, 1.0), (w / nw, h / nh)
+
+
+def resized_size(height: int, width: int, long_edge: int | None) -> tuple[int, int]:
+    """``(height, width)`` after :func:`resize_long_edge` (unchanged when ``long_edge`` is None or already met)."""
+    if long_edge is None or max(height, width) == long_edge:
+        return height, width
+    s = long_edge / max(height, width)
+    return max(1, round(height * s)), max(1, round(width * s))
 
 
 def padded_size(height: int, width: int) -> tuple[int, int]:
@@ -126,8 +133,9 @@ def fast_scores(net: GLFeatNet, levels: list[torch.Tensor]) -> torch.Tensor:
     return torch.sigmoid(fast_logits(net, levels))
 
 
-def _bilinear(feat: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
-    """Bilinear values of feat (C, h, w) at continuous pixel positions xy (N, 2) inside it: (N, C)."""
+def bilinear(feat: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+    """Bilinear values (N, C) of feat (C, h, w) at continuous pixel positions xy (N, 2) of its own grid, float32
+    (differentiable: training samples its descriptors with it too)."""
     h, w = feat.shape[-2:]
     grid = torch.stack([xy[:, 0] * (2.0 / max(w - 1, 1)) - 1.0, xy[:, 1] * (2.0 / max(h - 1, 1)) - 1.0], dim=-1)
     out = F.grid_sample(feat[None].float(), grid[None, None].float(), mode="bilinear", align_corners=True)
@@ -163,14 +171,12 @@ def fast_descriptors(net: GLFeatNet, levels: list[torch.Tensor], index: int, key
     for li, (level, weight) in enumerate(zip(levels, weights, strict=True)):
         feat = level[index]
         if li == 0:
-            mixed = _bilinear(feat, xy)
+            mixed = bilinear(feat, xy)
         else:
             h, w = feat.shape[-2:]
             sx = (w - 1) / (full_w - 1) if full_w > 1 else 0.0
             sy = (h - 1) / (full_h - 1) if full_h > 1 else 0.0
-            mixed = sum(
-                _bilinear(feat, torch.stack([cx * sx, cy * sy], dim=-1)) * cw[:, None] for cx, cy, cw in corners
-            )
+            mixed = sum(bilinear(feat, torch.stack([cx * sx, cy * sy], dim=-1)) * cw[:, None] for cx, cy, cw in corners)
         part = mixed @ weight[:-1].float().t()
         desc = part if desc is None else desc + part
     return F.normalize(desc, dim=-1)
@@ -180,7 +186,7 @@ def dense_descriptors(raw: torch.Tensor, keypoints: torch.Tensor) -> torch.Tenso
     """Bilinear samples of a dense raw descriptor map (D, H, W) at keypoints (N, 2), L2-normalised: (N, D)."""
     if keypoints.shape[0] == 0:
         return raw.new_zeros((0, raw.shape[0]), dtype=torch.float32)
-    return F.normalize(_bilinear(raw, keypoints), dim=-1)
+    return F.normalize(bilinear(raw, keypoints), dim=-1)
 
 
 def detect(logits: torch.Tensor, config: ExtractConfig) -> tuple[torch.Tensor, torch.Tensor]:

@@ -23,10 +23,7 @@ Prepared = PreparedImage
 
 def network_input_size(width: int, height: int, resize: int | None) -> tuple[int, int]:
     """``(width, height)`` of the padded network input for an image, as :func:`glfeat.inference` computes it."""
-    if resize is not None and max(width, height) != resize:
-        s = resize / max(width, height)
-        width, height = max(1, round(width * s)), max(1, round(height * s))
-    ph, pw = inf.padded_size(height, width)
+    ph, pw = inf.padded_size(*inf.resized_size(height, width, resize))
     return pw, ph
 
 

@@ -17,7 +17,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
-from ..inference import fast_descriptors
+from ..inference import bilinear, fast_descriptors, fast_logits
 from ..network import GLFeatNet
 
 
@@ -94,23 +94,9 @@ def sample_keypoints(logits: torch.Tensor, cell: int, generator: torch.Generator
 
 
 def score_logits(net: GLFeatNet, levels: list[torch.Tensor]) -> torch.Tensor:
-    """Dense score logits (B, H, W): the head's score row at each level, upsampled (``align_corners=True``) and
-    summed; equal to ``net(image).logits[:, 0]``."""
-    size = levels[0].shape[-2:]
-    total = None
-    for level, weight in zip(levels, net.head_weights(), strict=True):
-        s = F.conv2d(level, weight[-1:, :, None, None])
-        if s.shape[-2:] != size:
-            s = F.interpolate(s, size=size, mode="bilinear", align_corners=True)
-        total = s if total is None else total + s
-    return total[:, 0]
-
-
-def _sample_level(feat: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
-    """Bilinear values (N, C) of feat (C, h, w) at continuous positions xy (N, 2) of its own pixel grid."""
-    h, w = feat.shape[-2:]
-    grid = torch.stack([xy[:, 0] * (2.0 / max(w - 1, 1)) - 1.0, xy[:, 1] * (2.0 / max(h - 1, 1)) - 1.0], dim=-1)
-    return F.grid_sample(feat[None], grid[None, None].to(feat.dtype), mode="bilinear", align_corners=True)[0, :, 0].t()
+    """Dense score logits (B, H, W), equal to ``net(image).logits[:, 0]``: the fast path's
+    :func:`glfeat.inference.fast_logits`, which is differentiable."""
+    return fast_logits(net, levels)
 
 
 def sampled_descriptors(net: GLFeatNet, levels: list[torch.Tensor], index: int, xy: torch.Tensor) -> torch.Tensor:
@@ -128,7 +114,7 @@ def sampled_descriptors(net: GLFeatNet, levels: list[torch.Tensor], index: int, 
     for level, weight in zip(levels, net.head_weights(), strict=True):
         h, w = level.shape[-2:]
         scale = p.new_tensor([(w - 1) / max(full_w - 1, 1), (h - 1) / max(full_h - 1, 1)])
-        part = _sample_level(level[index], p * scale) @ weight[:-1].t()
+        part = bilinear(level[index], p * scale) @ weight[:-1].t()
         desc = part if desc is None else desc + part
     return F.normalize(desc, dim=-1)
 
