@@ -243,9 +243,12 @@ class GLFeat(GLFeatNet):
     def _map(self, fn, jobs: list, workers: int) -> list:
         if workers <= 1 or len(jobs) <= 1:
             return [fn(j) for j in jobs]
-        pool = self.__dict__.get("_pool")
-        if pool is None or pool._max_workers < workers:
-            pool = self.__dict__["_pool"] = ThreadPoolExecutor(workers, thread_name_prefix="glfeat-extract")
+        size, pool = self.__dict__.get("_pool", (0, None))
+        if size < workers:  # grow: replace the smaller pool (its idle threads exit on shutdown)
+            if pool is not None:
+                pool.shutdown(wait=False)
+            pool = ThreadPoolExecutor(workers, thread_name_prefix="glfeat-extract")
+            self.__dict__["_pool"] = (workers, pool)
         return list(pool.map(fn, jobs))
 
     def _run_group(self, items: list[PreparedImage]) -> list[Features]:
