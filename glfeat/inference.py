@@ -133,13 +133,67 @@ def fast_scores(net: GLFeatNet, levels: list[torch.Tensor]) -> torch.Tensor:
     return torch.sigmoid(fast_logits(net, levels))
 
 
+def _corners(x: torch.Tensor, y: torch.Tensor, w: int, h: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The four integer neighbours of continuous positions (x, y) of a w x h grid (clamped to it), as flat indices
+    (4, ...) ``y * w + x`` and their bilinear weights (4, ...)."""
+    x = x.clamp(0, w - 1)
+    y = y.clamp(0, h - 1)
+    x0 = x.floor().clamp(max=max(w - 2, 0))
+    y0 = y.floor().clamp(max=max(h - 2, 0))
+    fx, fy = x - x0, y - y0
+    xi0, yi0 = x0.long(), y0.long()
+    xi1, yi1 = (xi0 + 1).clamp(max=w - 1), (yi0 + 1).clamp(max=h - 1)
+    idx = torch.stack([yi0 * w + xi0, yi0 * w + xi1, yi1 * w + xi0, yi1 * w + xi1])
+    wts = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])
+    return idx, wts
+
+
+def _mix(feat: torch.Tensor, idx: torch.Tensor, wts: torch.Tensor) -> torch.Tensor:
+    """``sum_k wts[k, n] * feat[:, idx[k, n]]`` (N, C) for a (C, h, w) map, reading only those pixels.
+
+    The gather follows the memory layout (channels-last: each pixel's C values are contiguous). The result has the
+    map's dtype (float32 maps: float32 throughout; a bfloat16 map is mixed by a bfloat16 matmul with float32
+    accumulation rather than casting every gathered value). Differentiable.
+    """
+    c, h, w = feat.shape
+    k, n = idx.shape
+    flat_idx = idx.t().reshape(-1)  # pixel-major: the K values of one output are adjacent
+    if feat.stride(0) == 1 and feat.stride(2) == c:
+        vals = feat.permute(1, 2, 0).reshape(h * w, c).index_select(0, flat_idx)
+    else:
+        vals = feat.reshape(c, h * w).index_select(1, flat_idx).t()
+    weights = wts.t().to(feat.dtype).contiguous()[:, None, :]
+    return torch.bmm(weights, vals.reshape(n, k, c))[:, 0]
+
+
 def bilinear(feat: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
-    """Bilinear values (N, C) of feat (C, h, w) at continuous pixel positions xy (N, 2) of its own grid, float32
-    (differentiable: training samples its descriptors with it too)."""
-    h, w = feat.shape[-2:]
-    grid = torch.stack([xy[:, 0] * (2.0 / max(w - 1, 1)) - 1.0, xy[:, 1] * (2.0 / max(h - 1, 1)) - 1.0], dim=-1)
-    out = F.grid_sample(feat[None].float(), grid[None, None].float(), mode="bilinear", align_corners=True)
-    return out[0, :, 0].t()
+    """Bilinear values (N, C) of feat (C, h, w) at continuous pixel positions xy (N, 2) of its own grid, float32.
+
+    ``grid_sample(..., align_corners=True)`` for positions inside the map (others are clamped to it), from the four
+    gathered neighbours of each position (:func:`_mix`). Differentiable (training samples its descriptors with it).
+    """
+    xy = xy.float()
+    idx, wts = _corners(xy[:, 0], xy[:, 1], feat.shape[-1], feat.shape[-2])
+    return _mix(feat, idx, wts).float()
+
+
+def _coarse_taps(
+    p0: torch.Tensor, w0: torch.Tensor, p1: torch.Tensor, w1: torch.Tensor, scale: float, size: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One axis of a coarser level: two full-resolution taps (integer positions p0 <= p1 = p0 or p0 + 1, weights
+    w0, w1) read that level bilinearly at ``p * scale`` (scale <= 1); together they touch at most 3 consecutive
+    level pixels. Returns their indices (3, N) and summed weights (3, N)."""
+    u0, u1 = p0 * scale, p1 * scale
+    base = u0.floor().clamp(max=size - 1)
+    wts = u0.new_zeros((3, u0.shape[0]))
+    for u, wt in ((u0, w0), (u1, w1)):
+        f = u.floor().clamp(max=size - 1)
+        frac = u - f
+        c = (f - base).long()[None]  # 0 or 1
+        wts.scatter_add_(0, c, (wt * (1 - frac))[None])
+        wts.scatter_add_(0, c + 1, (wt * frac)[None])
+    cols = (base.long()[None] + torch.arange(3, device=u0.device)[:, None]).clamp(max=size - 1)
+    return cols, wts
 
 
 def fast_descriptors(net: GLFeatNet, levels: list[torch.Tensor], index: int, keypoints: torch.Tensor) -> torch.Tensor:
@@ -147,8 +201,9 @@ def fast_descriptors(net: GLFeatNet, levels: list[torch.Tensor], index: int, key
 
     The dense map at an integer pixel p is ``sum_l W_l up_l(level_l)(p)``, where ``up_l`` (bilinear,
     ``align_corners=True``) reads level l at ``p * (h_l - 1) / (H - 1)``. Sampling it bilinearly at a sub-pixel
-    keypoint mixes its four integer neighbours; everything is linear, so each level is mixed first (32 channels) and
-    projected once.
+    keypoint mixes its four integer neighbours, which read a coarser level at 3 x 3 pixels at most (bilinear is
+    separable): everything is linear, so each level's pixels are mixed first (32 channels) and the four mixtures
+    projected by the head at once.
 
     Args:
         keypoints: (N, 2) float (x, y) in network-input pixels.
@@ -160,26 +215,27 @@ def fast_descriptors(net: GLFeatNet, levels: list[torch.Tensor], index: int, key
     if keypoints.shape[0] == 0:
         return keypoints.new_zeros((0, net.config.descriptor_dim), dtype=torch.float32)
     xy = keypoints.float()
-    x0 = xy[:, 0].floor().clamp(0, full_w - 1)
-    y0 = xy[:, 1].floor().clamp(0, full_h - 1)
-    fx, fy = xy[:, 0] - x0, xy[:, 1] - y0
-    x1 = (x0 + 1).clamp(max=full_w - 1)
-    y1 = (y0 + 1).clamp(max=full_h - 1)
-    corners = [(x0, y0, (1 - fx) * (1 - fy)), (x1, y0, fx * (1 - fy)), (x0, y1, (1 - fx) * fy), (x1, y1, fx * fy)]
-    weights = net.head_weights()
-    desc = None
-    for li, (level, weight) in enumerate(zip(levels, weights, strict=True)):
+    x = xy[:, 0].clamp(0, full_w - 1)
+    y = xy[:, 1].clamp(0, full_h - 1)
+    x0, y0 = x.floor(), y.floor()
+    fx, fy = x - x0, y - y0
+    x1, y1 = (x0 + 1).clamp(max=full_w - 1), (y0 + 1).clamp(max=full_h - 1)
+    mixed = []
+    for li, level in enumerate(levels):
         feat = level[index]
+        h, w = feat.shape[-2:]
         if li == 0:
-            mixed = bilinear(feat, xy)
+            idx, wts = _corners(x, y, w, h)
         else:
-            h, w = feat.shape[-2:]
             sx = (w - 1) / (full_w - 1) if full_w > 1 else 0.0
             sy = (h - 1) / (full_h - 1) if full_h > 1 else 0.0
-            mixed = sum(bilinear(feat, torch.stack([cx * sx, cy * sy], dim=-1)) * cw[:, None] for cx, cy, cw in corners)
-        part = mixed @ weight[:-1].float().t()
-        desc = part if desc is None else desc + part
-    return F.normalize(desc, dim=-1)
+            cols, wx = _coarse_taps(x0, 1 - fx, x1, fx, sx, w)
+            rows, wy = _coarse_taps(y0, 1 - fy, y1, fy, sy, h)
+            idx = (rows[:, None] * w + cols[None]).reshape(9, -1)
+            wts = (wy[:, None] * wx[None]).reshape(9, -1)
+        mixed.append(_mix(feat, idx, wts))
+    head = net.convhead2.weight[: net.config.descriptor_dim, :, 0, 0].float()
+    return F.normalize(torch.cat(mixed, dim=1).float() @ head.t(), dim=-1)
 
 
 def dense_descriptors(raw: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor:

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import torch
 
+from . import fused
 from . import inference as inf
 from .config import ExtractConfig, GLFeatConfig
 from .features import Features
@@ -254,10 +255,7 @@ class GLFeat(GLFeatNet):
     def _run_group(self, items: list[PreparedImage]) -> list[Features]:
         precision = items[0].config.precision
         with torch.inference_mode():
-            with self._autocast(precision):
-                # channels_last halves the encoder's time on CPU (oneDNN) and is neutral on CUDA
-                x = inf.pad_batch([p.tensor for p in items]).contiguous(memory_format=torch.channels_last)
-                levels = self.levels(x)
+            levels = self._levels(inf.pad_batch([p.tensor for p in items]), precision)
             logits = inf.fast_logits(self, levels)
             out = []
             for b, p in enumerate(items):
@@ -265,6 +263,17 @@ class GLFeat(GLFeatNet):
                 desc = inf.fast_descriptors(self, levels, b, kp)
                 out.append(Features(inf.map_to_original(kp, p.scale), sc, desc, p.image_size))
         return out
+
+    def _levels(self, x: torch.Tensor, precision: str) -> list[torch.Tensor]:
+        """The four fusion levels for inference: the fused CPU encoder (:mod:`glfeat.fused`) in eval mode on CPU,
+        else the module under autocast."""
+        autocast = self._autocast(precision)  # validates the precision for this device
+        dtype = torch.float32 if precision == "float32" else autocast.fast_dtype
+        if not self.training and fused.supported(x.device, dtype):
+            return fused.fused_levels(self, x, dtype)
+        with autocast:
+            # channels_last halves the encoder's time on CPU (oneDNN) and is neutral on CUDA
+            return self.levels(x.contiguous(memory_format=torch.channels_last))
 
     def _autocast(self, precision: str):
         device_type = self.device.type
