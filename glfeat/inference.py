@@ -151,17 +151,18 @@ def _corners(x: torch.Tensor, y: torch.Tensor, w: int, h: int) -> tuple[torch.Te
 def _mix(feat: torch.Tensor, idx: torch.Tensor, wts: torch.Tensor) -> torch.Tensor:
     """``sum_k wts[k, n] * feat[:, idx[k, n]]`` (N, C) for a (C, h, w) map, reading only those pixels.
 
-    The gather follows the memory layout (channels-last: each pixel's C values are contiguous). The result has the
-    map's dtype (float32 maps: float32 throughout; a bfloat16 map is mixed by a bfloat16 matmul with float32
-    accumulation rather than casting every gathered value). Differentiable.
+    A channels-last map (inference) is a (h * w, C) table already: one ``embedding_bag`` (weighted sum of rows)
+    does the gather and the mixing. Otherwise (training) the pixels are gathered per channel and mixed by a batched
+    matmul. The result has the map's dtype (a bfloat16 map is mixed with bfloat16 weights, float32 accumulation,
+    rather than casting every gathered value). Differentiable.
     """
     c, h, w = feat.shape
     k, n = idx.shape
-    flat_idx = idx.t().reshape(-1)  # pixel-major: the K values of one output are adjacent
     if feat.stride(0) == 1 and feat.stride(2) == c:
-        vals = feat.permute(1, 2, 0).reshape(h * w, c).index_select(0, flat_idx)
-    else:
-        vals = feat.reshape(c, h * w).index_select(1, flat_idx).t()
+        table = feat.permute(1, 2, 0).reshape(h * w, c)
+        bags = idx.t().contiguous()
+        return F.embedding_bag(bags, table, per_sample_weights=wts.t().to(feat.dtype).contiguous(), mode="sum")
+    vals = feat.reshape(c, h * w).index_select(1, idx.t().reshape(-1)).t()  # pixel-major: a bag's K rows adjacent
     weights = wts.t().to(feat.dtype).contiguous()[:, None, :]
     return torch.bmm(weights, vals.reshape(n, k, c))[:, 0]
 
@@ -192,8 +193,8 @@ def _coarse_taps(
         c = (f - base).long()[None]  # 0 or 1
         wts.scatter_add_(0, c, (wt * (1 - frac))[None])
         wts.scatter_add_(0, c + 1, (wt * frac)[None])
-    cols = (base.long()[None] + torch.arange(3, device=u0.device)[:, None]).clamp(max=size - 1)
-    return cols, wts
+    b = base.long()
+    return torch.stack([b, b + 1, b + 2]).clamp(max=size - 1), wts
 
 
 def fast_descriptors(net: GLFeatNet, levels: list[torch.Tensor], index: int, keypoints: torch.Tensor) -> torch.Tensor:
@@ -234,8 +235,9 @@ def fast_descriptors(net: GLFeatNet, levels: list[torch.Tensor], index: int, key
             idx = (rows[:, None] * w + cols[None]).reshape(9, -1)
             wts = (wy[:, None] * wx[None]).reshape(9, -1)
         mixed.append(_mix(feat, idx, wts))
-    head = net.convhead2.weight[: net.config.descriptor_dim, :, 0, 0].float()
-    return F.normalize(torch.cat(mixed, dim=1).float() @ head.t(), dim=-1)
+    mixed = torch.cat(mixed, dim=1)  # (N, 4 * fusion_channels) in the levels' dtype
+    head = net.convhead2.weight[: net.config.descriptor_dim, :, 0, 0].to(mixed.dtype)
+    return F.normalize((mixed @ head.t()).float(), dim=-1)
 
 
 def dense_descriptors(raw: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor:
