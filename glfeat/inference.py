@@ -7,7 +7,8 @@ Two ways to get the same keypoints and descriptors:
 * the fast path (:func:`fast_logits` + :func:`fast_descriptors`): the fusion 1x1 conv is linear and commutes with
   bilinear upsampling, so the head is applied to every level at that level's own resolution. Only the score channel
   is computed densely; the 128 descriptor channels only at the keypoints, by interpolating each level exactly as
-  ``align_corners=True`` upsampling followed by bilinear sampling would.
+  ``align_corners=True`` upsampling followed by bilinear sampling would, gathering only the pixels that this reads.
+  In eval mode on CPU the levels come from the fused encoder of :mod:`glfeat.fused`.
 """
 
 from __future__ import annotations

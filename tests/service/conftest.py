@@ -119,7 +119,8 @@ def serve(settings: Settings | None = None, model: glfeat.GLFeat | None = None, 
 
 
 class Gate:
-    """Holds the real model inside ``levels`` (a forward pre-hook on its first block) until :meth:`open`.
+    """Holds the real model at the start of each network call (its ``_levels``, the one entry of the fast path on
+    every device) until :meth:`open`.
 
     ``entered`` is set each time a network call reaches the gate; every wait is bounded by :data:`WAIT_S`.
     """
@@ -127,18 +128,22 @@ class Gate:
     def __init__(self, model: glfeat.GLFeat) -> None:
         self.entered = threading.Event()
         self._open = threading.Event()
-        self._handle = model.block1.register_forward_pre_hook(self._hook)
+        self._model = model
+        levels = model._levels
 
-    def _hook(self, module, args):
-        self.entered.set()
-        self._open.wait(WAIT_S)
+        def gated(*args, **kwargs):
+            self.entered.set()
+            self._open.wait(WAIT_S)
+            return levels(*args, **kwargs)
+
+        model.__dict__["_levels"] = gated
 
     def open(self) -> None:
         self._open.set()
 
     def remove(self) -> None:
         self._open.set()
-        self._handle.remove()
+        self._model.__dict__.pop("_levels", None)
 
 
 def metric_value(text: str, name: str) -> float:
