@@ -169,7 +169,7 @@ def main(argv=None) -> int:
     parser.add_argument("--weights", help="weights of the local server (default: shipped, else ALIKE-N)")
     parser.add_argument("--max-keypoints", type=int, default=4096)
     parser.add_argument("--resize", type=int, help="network long edge (default: the images as they are)")
-    parser.add_argument("--ratio", type=float, help="ratio test of the GLFeat matcher (default: mutual NN only)")
+    parser.add_argument("--ratio", type=float, default=sfm.SFM_RATIO, help="ratio test of the GLFeat matcher")
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="COLMAP (and local torch) threads")
     parser.add_argument("--work", type=Path, help="keep the outputs here (default: a temporary folder)")
     parser.add_argument("--json", type=Path, help="write the results here")

@@ -37,6 +37,10 @@ log = logging.getLogger("glfeat_client")
 CAMERA_MODES = ("auto", "single", "per_image")
 #: COLMAP's focal length guess without EXIF: 1.2 times the long side.
 DEFAULT_FOCAL_FACTOR = 1.2
+# Lowe's ratio (both directions) of the matcher when the caller sets none. Mutual NN alone let repeated structure
+# through: on castle-P19 one image was registered in the wrong place; with 0.95 all 19 are right, and on the held-out
+# Herz-Jesus-P8 the median camera-centre error fell from 0.0100 to 0.0083 (0.90: 0.0093). Pass ratio=1.0 to disable.
+SFM_RATIO = 0.95
 
 
 def _pycolmap():
@@ -373,6 +377,11 @@ def make_pairs(names: Sequence[str], pairs="exhaustive") -> list[tuple[str, str]
     return hloc.pairs_from_list(pairs, names)
 
 
+def _sfm_match_options(options: MatchOptions | None) -> MatchOptions:
+    options = options or MatchOptions()
+    return options if options.ratio is not None else options.replace(ratio=SFM_RATIO)
+
+
 def run_sfm(
     client,
     images: str | os.PathLike,
@@ -399,7 +408,8 @@ def run_sfm(
         images: the image folder (names are paths relative to it).
         out: the output folder (see :class:`SfMResult`); features and matches already there are reused.
         options: extraction options (e.g. ``max_keypoints``, ``resize``).
-        match_options: ratio / min_similarity of the matcher (COLMAP verifies the geometry).
+        match_options: ratio / min_similarity of the matcher (COLMAP verifies the geometry); the ratio defaults to
+            :data:`SFM_RATIO`.
         names: a subset of the images (default: all under ``images``).
         pairs: see :func:`make_pairs`.
         matcher: ``"service"`` (``/match`` on the stored features) or ``"local"`` (numpy mutual NN here).
@@ -413,7 +423,7 @@ def run_sfm(
     if matcher not in ("service", "local"):
         raise ValueError(f"matcher must be 'service' or 'local', got {matcher!r}")
     options = options or ExtractOptions()
-    match_options = match_options or MatchOptions()
+    match_options = _sfm_match_options(match_options)
     images, out = Path(images), Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
@@ -533,7 +543,7 @@ def localize(
         client: a :class:`~glfeat_client.GLFeatClient` to extract (and match) with.
         name: the query's name for the result.
         options: extraction options (default: those recorded in ``features``).
-        match_options: ratio / min_similarity.
+        match_options: ratio / min_similarity; the ratio defaults to :data:`SFM_RATIO`.
         references: registered images to match against (default: all).
         matcher: ``"service"`` (``/match``) or ``"local"`` (numpy); default: the service when ``client`` is given.
         camera: a ``pycolmap.Camera`` for the query; default: the model's camera when it has exactly one of the
@@ -544,7 +554,7 @@ def localize(
     pycolmap = _pycolmap()
     if not hasattr(reconstruction, "images"):
         reconstruction = pycolmap.Reconstruction(str(reconstruction))
-    match_options = match_options or MatchOptions()
+    match_options = _sfm_match_options(match_options)
     matcher = matcher or ("service" if client is not None else "local")
     if matcher not in ("service", "local") or (matcher == "service" and client is None):
         raise ValueError(f"matcher must be 'local', or 'service' with a client; got {matcher!r}")

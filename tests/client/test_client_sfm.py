@@ -55,6 +55,14 @@ def test_sfm_cli_registers_every_image_of_a_real_scene(cli, url, scene, tmp_path
         np.testing.assert_allclose(db.read_keypoints(image.image_id)[:, :2], want + 0.5, atol=1e-5)
     assert len(hloc.read_pairs(out / "pairs.txt")) == 28
 
+    # without a ratio flag the service matched with the SfM default ratio test (same rules as the local matcher)
+    f0, f1 = (hloc.read_features(out / "features.h5", n) for n in ("0000.jpg", "0001.jpg"))
+    got, _ = hloc.read_matches(out / "matches.h5", "0000.jpg", "0001.jpg")
+    want, _ = hloc.mutual_nn(f0.descriptors, f1.descriptors, ratio=sfm.SFM_RATIO)
+    plain, _ = hloc.mutual_nn(f0.descriptors, f1.descriptors)
+    np.testing.assert_array_equal(got, want)
+    assert len(want) < len(plain)
+
 
 def test_localize_a_held_out_image(cli, url, scene, tmp_path):
     folder, cams, diameter = scene
