@@ -18,7 +18,7 @@ import threading
 import torch
 import torch.nn.functional as F
 
-from .network import ConvBlock, GLFeatNet, ResBlock
+from .network import ConvBlock, GLFeatNet, ResBlock, fold_bn
 
 __all__ = ["FusedLevels", "fused_levels", "supported"]
 
@@ -36,12 +36,7 @@ def supported(device: torch.device, dtype: torch.dtype) -> bool:
 
 
 def _fold(conv: torch.nn.Conv2d, bn: torch.nn.BatchNorm2d | None, dtype: torch.dtype):
-    weight, bias = conv.weight, conv.bias
-    if bn is not None:
-        scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
-        weight = weight * scale[:, None, None, None]
-        shift = bn.bias - bn.running_mean * scale
-        bias = shift if bias is None else shift + bias * scale
+    weight, bias = (conv.weight, conv.bias) if bn is None else fold_bn(conv, bn)
     weight = weight.detach().to(dtype).contiguous(memory_format=torch.channels_last)
     return weight, None if bias is None else bias.detach().to(dtype), conv.padding[0]
 

@@ -36,16 +36,21 @@ class DenseMaps(NamedTuple):
     logits: torch.Tensor
 
 
-def conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d, x: torch.Tensor) -> torch.Tensor:
-    """``bn(conv(x))``; in eval mode BatchNorm is folded into the convolution (one pass over the map, not two)."""
-    if bn.training:
-        return bn(conv(x))
+def fold_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weight and bias of the one convolution equal to ``bn(conv(x))`` with BatchNorm's running statistics."""
     scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
     weight = conv.weight * scale[:, None, None, None]
     bias = bn.bias - bn.running_mean * scale
     if conv.bias is not None:
         bias = bias + conv.bias * scale
-    return F.conv2d(x, weight, bias, conv.stride, conv.padding)
+    return weight, bias
+
+
+def conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d, x: torch.Tensor) -> torch.Tensor:
+    """``bn(conv(x))``; in eval mode BatchNorm is folded into the convolution (one pass over the map, not two)."""
+    if bn.training:
+        return bn(conv(x))
+    return F.conv2d(x, *fold_bn(conv, bn), conv.stride, conv.padding)
 
 
 class ConvBlock(nn.Module):
