@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 import glfeat
+from glfeat.allocator import retain_freed_memory
 from glfeat.data import data_root, weights_root
 
 
@@ -79,7 +80,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seconds", type=float, default=4.0, help="measuring time per method")
     ap.add_argument("--max-keypoints", type=int, default=5000)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument(
+        "--system-malloc",
+        action="store_true",
+        help="leave glibc malloc as it is (default: glfeat.allocator.retain_freed_memory(), as the service does; "
+        "it applies to every method of this process alike)",
+    )
     args = ap.parse_args(argv)
+    retained = False if args.system_malloc else retain_freed_memory()
     torch.set_num_threads(args.threads)
     cv2.setNumThreads(args.threads)
     image = load_image()
@@ -120,7 +128,8 @@ def main(argv: list[str] | None = None) -> None:
     except ImportError:
         pass
 
-    print(f"device {dev}, {args.threads} threads, 640x480 image, up to {k} keypoints; GLFeat: {source}")
+    malloc = "freed memory retained" if retained else "system malloc settings"
+    print(f"device {dev}, {args.threads} threads, 640x480 image, up to {k} keypoints; GLFeat: {source}; {malloc}")
     report("latency: one image at a time", results, precisions)
 
     if dev == "cpu" and args.threads > 1:

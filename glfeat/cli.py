@@ -65,6 +65,10 @@ def _info(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] != "serve":  # the service decides by its own setting
+        from .allocator import retain_unless_disabled
+
+        retain_unless_disabled()
     # sub-programs with their own parsers
     if argv and argv[0] == "serve":
         from service.cli import main as serve_main

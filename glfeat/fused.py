@@ -16,7 +16,6 @@ from __future__ import annotations
 import threading
 
 import torch
-import torch.nn.functional as F
 
 from .network import ConvBlock, GLFeatNet, ResBlock, fold_bn
 
@@ -77,6 +76,16 @@ class FusedLevels:
         c1, c2, down = params
         return self._conv_add_relu(self._conv(x, c1), self._conv(x, down, "none"), c2)
 
+    @staticmethod
+    def _max_pool(x: torch.Tensor, k: int) -> torch.Tensor:
+        """``F.max_pool2d(x, k)`` for k a power of two dividing H and W, as element-wise maxima of strided views:
+        the same values, about twice as fast as ``max_pool2d`` on these channels-last maps."""
+        while k > 1:
+            x = torch.maximum(x[:, :, 0::2], x[:, :, 1::2])
+            x = torch.maximum(x[:, :, :, 0::2], x[:, :, :, 1::2])
+            k //= 2
+        return x
+
     def __call__(self, image: torch.Tensor) -> list[torch.Tensor]:
         """The four fusion levels (B, fusion_channels, H/s, W/s), channels-last, in the compute dtype."""
         h, w = image.shape[-2:]
@@ -84,9 +93,9 @@ class FusedLevels:
             raise ValueError(f"the encoder needs H and W divisible by 32, got {h}x{w}")
         x = image.to(self.dtype).contiguous(memory_format=torch.channels_last)
         x1 = self._conv(self._conv(x, self.block1[0]), self.block1[1])
-        x2 = self._res(F.max_pool2d(x1, 2), self.res[0])
-        x3 = self._res(F.max_pool2d(x2, 4), self.res[1])
-        x4 = self._res(F.max_pool2d(x3, 4), self.res[2])
+        x2 = self._res(self._max_pool(x1, 2), self.res[0])
+        x3 = self._res(self._max_pool(x2, 4), self.res[1])
+        x4 = self._res(self._max_pool(x3, 4), self.res[2])
         if self.net.gem is not None:
             x4 = self.net.gem(x4.float()).to(self.dtype).contiguous(memory_format=torch.channels_last)
         return [self._conv(x, p) for x, p in zip((x1, x2, x3, x4), self.fusion, strict=True)]

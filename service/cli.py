@@ -54,9 +54,13 @@ def serve(settings: Settings) -> int:
     """Load the model, then run uvicorn until SIGINT/SIGTERM (in-flight requests finish first)."""
     import uvicorn
 
+    from glfeat.allocator import retain_freed_memory
+
     from .app import StartupError, create_app, load_model
 
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if settings.retain_freed_memory and retain_freed_memory():
+        logging.getLogger("glfeat.service").info("malloc keeps freed memory (glfeat.allocator)")
     try:
         model = load_model(settings)  # fail here, before binding the port, with a clear message
     except StartupError as err:

@@ -46,6 +46,11 @@ class Settings(BaseSettings):
         "with one torch thread: small convolutions scale poorly across intra-op threads)",
     )
     warmup: bool = Field(True, description="run one warm-up pass before /readyz turns ready")
+    retain_freed_memory: bool = Field(
+        True,
+        description="keep freed feature-map memory in the process (glibc malloc) instead of faulting fresh pages in "
+        "for every image; see glfeat.allocator",
+    )
 
     # --- batching
     max_batch_size: int = Field(8, ge=1, le=256, description="most images per network call")

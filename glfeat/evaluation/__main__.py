@@ -109,8 +109,10 @@ def main(argv: list[str] | None = None) -> int:
     import cv2
     import torch
 
+    from ..allocator import retain_unless_disabled
     from ..model import WeightsNotFoundError
 
+    retain_unless_disabled()
     if args.threads:
         torch.set_num_threads(args.threads)
         cv2.setNumThreads(args.threads)

@@ -62,6 +62,9 @@ def _revalidate_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    from ..allocator import retain_unless_disabled
+
+    retain_unless_disabled()
     if argv and argv[0] == "export":
         args = _export_parser().parse_args(argv[1:])
         from .trainer import export_checkpoint

@@ -1,0 +1,74 @@
+"""Keep freed heap memory inside the process (glibc malloc), so that each inference reuses warm pages.
+
+Every CPU extraction allocates and frees tens of megabytes of feature maps (at 640x480: the 16- and 32-channel
+full-resolution maps alone are 10 and 20 MB). glibc serves blocks above its mmap threshold with fresh ``mmap`` pages
+and unmaps them at ``free``, so the next image faults every page in again and the kernel zeroes it: ~12,000 minor page
+faults per 640x480 image, a third of the extraction time (measured with ``bench/extract_speed.py``; the figures are in
+the README). Raising the mmap threshold to glibc's maximum and the trim threshold keeps that memory in the heap
+for the next image. The price is that the process keeps its peak heap (it stays reusable, for any size).
+
+Process-wide and opt-in: the service and the ``glfeat`` commands call :func:`retain_freed_memory` at start-up;
+a program that embeds the library calls it once itself (``GLFEAT_RETAIN_FREED_MEMORY=0`` turns the commands' call off).
+It does nothing off glibc (macOS, musl, Windows).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+import sys
+
+__all__ = ["retain_freed_memory"]
+
+# glibc's malloc.h
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_THRESHOLD = -3
+#: glibc's largest mmap threshold on 64-bit systems (HEAP_MAX / 2 = 32 MiB); larger blocks are always mmapped
+MMAP_THRESHOLD_MAX = 32 * 1024 * 1024
+
+
+def retain_freed_memory(trim_threshold: int = 1 << 30, mmap_threshold: int = MMAP_THRESHOLD_MAX) -> bool:
+    """Tell glibc malloc to keep freed blocks up to ``mmap_threshold`` bytes in the heap and to return heap memory
+    to the system only when more than ``trim_threshold`` bytes are free at its top.
+
+    Returns:
+        True when both settings were applied; False off Linux/glibc or when glibc refused a value.
+
+    Raises:
+        ValueError: a threshold is not a positive number of bytes, or ``mmap_threshold`` exceeds glibc's maximum.
+    """
+    for name, value in (("trim_threshold", trim_threshold), ("mmap_threshold", mmap_threshold)):
+        if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+            raise ValueError(f"{name} must be a positive number of bytes, got {value!r}")
+    if mmap_threshold > MMAP_THRESHOLD_MAX:
+        raise ValueError(
+            f"mmap_threshold must be at most {MMAP_THRESHOLD_MAX} bytes, glibc's limit; got {mmap_threshold}"
+        )
+    libc = _glibc()
+    if libc is None:
+        return False
+    ok_trim = libc.mallopt(_M_TRIM_THRESHOLD, min(trim_threshold, 2**31 - 1))
+    ok_mmap = libc.mallopt(_M_MMAP_THRESHOLD, mmap_threshold)
+    return bool(ok_trim) and bool(ok_mmap)
+
+
+def retain_unless_disabled() -> bool:
+    """What the commands call at start-up: :func:`retain_freed_memory` unless ``GLFEAT_RETAIN_FREED_MEMORY`` is
+    ``0`` / ``false`` / ``no`` / ``off``. Returns whether it was applied."""
+    if os.environ.get("GLFEAT_RETAIN_FREED_MEMORY", "1").strip().lower() in {"0", "false", "no", "off"}:
+        return False
+    return retain_freed_memory()
+
+
+def _glibc():
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.gnu_get_libc_version  # noqa: B018 - only glibc has it (musl does not)
+    except (OSError, AttributeError):
+        return None
+    libc.mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    libc.mallopt.restype = ctypes.c_int
+    return libc
