@@ -25,7 +25,8 @@ from .network import STRIDE, GLFeatNet
 
 
 def image_to_tensor(image) -> torch.Tensor:
-    """Validate one image and convert it to a (3, H, W) float32 tensor in [0, 1] on the host or its own device.
+    """Validate one image and convert it to a (3, H, W) float32 tensor in [0, 1] on the host or its own device
+    (not necessarily contiguous: an array's layout is kept, grayscale is expanded).
 
     Accepted: an H x W x 3 RGB or H x W grayscale numpy array (uint8, or float in [0, 1]), an H x W x 1 array, or a
     torch tensor shaped (3, H, W), (1, H, W), (H, W) or (1, 3, H, W) (uint8, or float in [0, 1]).
@@ -61,7 +62,7 @@ def image_to_tensor(image) -> torch.Tensor:
     if t.shape[1] == 0 or t.shape[2] == 0:
         raise ValueError(f"image is empty: {t.shape[1]} x {t.shape[2]} pixels")
     if t.dtype == torch.uint8:
-        t = t.float() / 255.0
+        t = t.float().div_(255.0)  # keeps an H x W x 3 array's pixel-major layout: pad_batch writes channels-last
     elif t.dtype.is_floating_point:
         t = t.float()
         if not bool(torch.isfinite(t).all()):
@@ -73,7 +74,7 @@ def image_to_tensor(image) -> torch.Tensor:
         raise ValueError(f"image dtype must be uint8 or floating point in [0, 1], got {t.dtype}")
     if t.shape[0] == 1:
         t = t.expand(3, -1, -1)
-    return t.contiguous()
+    return t
 
 
 def resize_long_edge(image: torch.Tensor, long_edge: int | None) -> tuple[torch.Tensor, tuple[float, float]]:
@@ -104,7 +105,8 @@ def padded_size(height: int, width: int) -> tuple[int, int]:
 
 
 def pad_batch(images: list[torch.Tensor]) -> torch.Tensor:
-    """Zero-pad (bottom, right) each (3, H, W) image to its multiple-of-32 size and stack them.
+    """Zero-pad (bottom, right) each (3, H, W) image to its multiple-of-32 size and stack them, channels-last
+    (the layout the encoder runs in), with one copy of each image.
 
     Raises:
         ValueError: the images do not share one padded size (batch only such images: each must see exactly the
@@ -114,7 +116,15 @@ def pad_batch(images: list[torch.Tensor]) -> torch.Tensor:
     if len(sizes) != 1:
         raise ValueError(f"pad_batch needs images of one padded size, got {sorted(sizes)}")
     ph, pw = sizes.pop()
-    return torch.stack([F.pad(im, (0, pw - im.shape[-1], 0, ph - im.shape[-2])) for im in images])
+    first = images[0]
+    out = torch.empty((len(images), first.shape[0], ph, pw), dtype=first.dtype, device=first.device)
+    out = out.contiguous(memory_format=torch.channels_last)
+    for b, im in enumerate(images):
+        h, w = im.shape[-2:]
+        out[b, :, :h, :w] = im
+        out[b, :, h:] = 0
+        out[b, :, :h, w:] = 0
+    return out
 
 
 def fast_logits(net: GLFeatNet, levels: list[torch.Tensor]) -> torch.Tensor:

@@ -265,3 +265,19 @@ def test_detect_ranks_on_logits_where_the_sigmoid_saturates():
     kp, scores = inf.detect(logits, cfg.replace(max_keypoints=None, detection_threshold=0.5))
     assert kp.tolist() == [[30.0, 30.0], [11.0, 10.0], [30.0, 20.0]]
     np.testing.assert_allclose(scores[-1].item(), 1 / (1 + np.exp(-2.0)), rtol=1e-6)
+
+
+def test_pad_batch_zero_pads_channels_last_whatever_the_input_layout():
+    g = torch.Generator().manual_seed(0)
+    rgb = inf.image_to_tensor((torch.rand(45, 70, 3, generator=g) * 255).to(torch.uint8).numpy())  # pixel-major
+    gray = inf.image_to_tensor((torch.rand(40, 64, generator=g) * 255).to(torch.uint8).numpy())  # expanded
+    planar = torch.rand(3, 33, 50, generator=g)  # contiguous (3, H, W)
+    for images in ([rgb], [gray, gray[:, :39, :60]], [planar]):
+        out = inf.pad_batch(images)
+        ph, pw = inf.padded_size(*images[0].shape[-2:])
+        assert out.shape == (len(images), 3, ph, pw)
+        assert out.is_contiguous(memory_format=torch.channels_last)
+        for b, im in enumerate(images):
+            h, w = im.shape[-2:]
+            assert torch.equal(out[b, :, :h, :w], im)
+            assert not out[b, :, h:].any() and not out[b, :, :, w:].any()
