@@ -293,7 +293,7 @@ def detect(logits: torch.Tensor, config: ExtractConfig) -> tuple[torch.Tensor, t
     ys, xs = ys[order], xs[order]
     kp = torch.stack([xs, ys], dim=-1).float()
     if config.subpixel and r > 0 and kp.shape[0] > 0:
-        kp = kp + _soft_argmax_offsets(torch.sigmoid(s), xs, ys, r, config.subpixel_temperature)
+        kp = kp + _soft_argmax_offsets(s, xs, ys, r, config.subpixel_temperature)
         kp[:, 0].clamp_(0, w - 1)
         kp[:, 1].clamp_(0, h - 1)
     return kp, torch.sigmoid(vals)
@@ -312,15 +312,23 @@ def _window_max(s: torch.Tensor, r: int) -> torch.Tensor:
     return F.max_pool2d(s[None, None], 2 * r + 1, stride=1, padding=r)[0, 0]
 
 
-def _soft_argmax_offsets(s: torch.Tensor, xs: torch.Tensor, ys: torch.Tensor, r: int, t: float) -> torch.Tensor:
-    """Soft-argmax (temperature t) of the scores in each peak's (2r+1)^2 window, as an (x, y) offset (N, 2)."""
-    padded = F.pad(s, (r, r, r, r))
-    d = torch.arange(-r, r + 1, device=s.device)
-    dy, dx = torch.meshgrid(d, d, indexing="ij")
-    dx, dy = dx.reshape(-1), dy.reshape(-1)
-    patch = padded[(ys[:, None] + r + dy[None]), (xs[:, None] + r + dx[None])]  # (N, K)
+def _soft_argmax_offsets(logits: torch.Tensor, xs: torch.Tensor, ys: torch.Tensor, r: int, t: float) -> torch.Tensor:
+    """Soft-argmax (temperature t) of the scores ``sigmoid(logits)`` in each peak's (2r+1)^2 window, as an (x, y)
+    offset (N, 2). Pixels outside the map count as score 0. Only the windows are read (one flat gather)."""
+    h, w = logits.shape
+    inside = bool((xs.min() >= r) & (ys.min() >= r) & (xs.max() < w - r) & (ys.max() < h - r))
+    if inside:  # the usual case (remove_borders >= r): no padded copy of the map
+        flat, pw = logits.reshape(-1), w
+        xs_p, ys_p = xs - r, ys - r
+    else:
+        flat, pw = F.pad(logits, (r, r, r, r), value=-math.inf).reshape(-1), w + 2 * r
+        xs_p, ys_p = xs, ys
+    d = torch.arange(2 * r + 1, device=logits.device)
+    window = (d[:, None] * pw + d[None]).reshape(-1)  # (K,) flat offsets from the window's top-left pixel
+    patch = torch.sigmoid(flat[(ys_p * pw + xs_p)[:, None] + window[None]])  # (N, K)
     weight = torch.softmax((patch - patch.max(dim=1, keepdim=True).values) / t, dim=1)
-    return torch.stack([(weight * dx[None]).sum(1), (weight * dy[None]).sum(1)], dim=-1)
+    offsets = torch.stack(torch.meshgrid(d - r, d - r, indexing="xy"), dim=-1).reshape(-1, 2)  # (K, 2): (dx, dy)
+    return weight @ offsets.to(weight.dtype)
 
 
 def map_to_original(keypoints: torch.Tensor, scale: tuple[float, float]) -> torch.Tensor:

@@ -281,3 +281,34 @@ def test_pad_batch_zero_pads_channels_last_whatever_the_input_layout():
             h, w = im.shape[-2:]
             assert torch.equal(out[b, :, :h, :w], im)
             assert not out[b, :, h:].any() and not out[b, :, :, w:].any()
+
+
+def _soft_argmax_reference(logits: np.ndarray, x: int, y: int, r: int, t: float) -> tuple[float, float]:
+    """Per-keypoint loop: scores of the window (0 outside the map), softmax at temperature t, mean offset."""
+    h, w = logits.shape
+    scores, offsets = [], []
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            inside = 0 <= x + dx < w and 0 <= y + dy < h
+            scores.append(1 / (1 + np.exp(-logits[y + dy, x + dx])) if inside else 0.0)
+            offsets.append((dx, dy))
+    scores = np.array(scores)
+    weight = np.exp((scores - scores.max()) / t)
+    weight /= weight.sum()
+    return tuple(weight @ np.array(offsets, dtype=np.float64))
+
+
+@pytest.mark.parametrize("remove_borders", [0, 4])
+def test_subpixel_refinement_is_the_soft_argmax_of_the_window(remove_borders):
+    """Against a per-keypoint loop, on a random map; remove_borders=0 keeps peaks on the border (windows leave it)."""
+    g = torch.Generator().manual_seed(3)
+    logits = torch.randn(37, 45, generator=g) * 2
+    cfg = glfeat.ExtractConfig(max_keypoints=None, remove_borders=remove_borders, subpixel_temperature=0.2)
+    kp, _ = inf.detect(logits, cfg)
+    ints, _ = inf.detect(logits, cfg.replace(subpixel=False))
+    assert len(kp) == len(ints) > 20
+    if remove_borders == 0:
+        assert ((ints == 0) | (ints[:, :1] == 44) | (ints[:, 1:] == 36)).any()  # some peaks on the border
+    for (x, y), refined in zip(ints.long().tolist(), kp.tolist(), strict=True):
+        dx, dy = _soft_argmax_reference(logits.numpy().astype(np.float64), x, y, cfg.nms_radius, 0.2)
+        assert refined == pytest.approx([min(max(x + dx, 0), 44), min(max(y + dy, 0), 36)], abs=1e-5)
