@@ -1,6 +1,7 @@
 """The paper's Table I (GEM ablation) on the homography sequences, every model measured in this one run.
 
     python bench/ablation_gem.py --wo-gem runs/glfeat-wo-gem-alike/export.pth [--with-gem glfeat/weights/glfeat.pth]
+        [--preset glfeat-ms5-n5000]
 
 Rows: GLFeat with GEM (default: the shipped weights), GLFeat w.o. GEM trained on the same schedule, and ALIKE-N
 (GEM off, its published weights: the common start of both). Columns: Rep, MS, MMA@3, MHA@3, parameters (M).
@@ -25,17 +26,19 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threshold", type=float, default=3.0)
     ap.add_argument("--max-keypoints", type=int, default=5000)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--preset", help="extract every model with this preset's scales (default: single scale)")
     args = ap.parse_args(argv)
+    scales = glfeat.preset(args.preset).scales if args.preset else (1.0,)
     torch.set_num_threads(args.threads)
     models = {
         "w. GEM": glfeat.GLFeat.from_pretrained(args.with_gem, device="cpu"),
         "w.o. GEM": glfeat.GLFeat.from_pretrained(args.wo_gem, device="cpu"),
         "ALIKE-N (start)": glfeat.GLFeat.from_pretrained(weights_root() / "alike-n" / "alike-n.pth", device="cpu"),
     }
-    extractors = {name: from_model(name, m, args.max_keypoints) for name, m in models.items()}
+    extractors = {name: from_model(name, m, args.max_keypoints, scales=scales) for name, m in models.items()}
     res = evaluate_hpatches(args.root, extractors, threshold=args.threshold)
     t = args.threshold
-    print(f"HPatches protocol on {args.root}, {args.threshold:g} px, up to {args.max_keypoints} keypoints")
+    print(f"HPatches protocol on {args.root}, {t:g} px, up to {args.max_keypoints} keypoints, scales {scales}")
     print(f"{'method':<18}{'gem':>5}{'Rep':>8}{'MS':>8}{f'MMA@{t:g}':>9}{f'MHA@{t:g}':>9}{'Params (M)':>12}")
     for name, m in models.items():
         o = res["methods"][name]["overall"]

@@ -55,6 +55,10 @@ class ExtractConfig:
         precision: ``float32`` (default), ``float16`` (CUDA only) or ``bfloat16`` (CPU or CUDA).
         resize: if set, the image is resized so that its long edge is this many pixels before the network;
             keypoints are always returned in pixels of the original image.
+        scales: image scales to detect at, relative to the (resized) image, e.g. ``(1.0, 0.7071, 0.5)``: each scale
+            is detected and described on its own (up to ``max_keypoints`` each), then all keypoints are merged and
+            the best ``max_keypoints`` by score kept. ``(1.0,)`` (default) is the paper's single-scale extraction;
+            more scales cost their pixels (``(1, 0.71, 0.5)``: 1.75x) and help under large scale changes.
     """
 
     max_keypoints: int | None = 5000
@@ -65,6 +69,7 @@ class ExtractConfig:
     subpixel_temperature: float = 0.1
     precision: str = "float32"
     resize: int | None = None
+    scales: tuple[float, ...] = (1.0,)
 
     def __post_init__(self) -> None:
         if self.max_keypoints is not None and (
@@ -83,10 +88,30 @@ class ExtractConfig:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.resize is not None and (not isinstance(self.resize, int) or self.resize < 32):
             raise ValueError(f"resize must be None or an int >= 32 (long edge in pixels), got {self.resize!r}")
+        object.__setattr__(self, "scales", _check_scales(self.scales))
 
     def replace(self, **changes) -> ExtractConfig:
         """A copy with ``changes`` applied; unknown names raise ``TypeError``."""
         return dataclasses.replace(self, **changes)
+
+
+#: the largest image scale :attr:`ExtractConfig.scales` accepts (upsampling beyond it only costs time)
+MAX_SCALE = 4.0
+
+
+def _check_scales(scales) -> tuple[float, ...]:
+    if isinstance(scales, (str, bytes)) or not hasattr(scales, "__iter__"):
+        raise ValueError(f"scales must be a sequence of numbers, got {scales!r}")
+    values = tuple(scales)
+    if not values:
+        raise ValueError("scales must hold at least one scale, e.g. (1.0,)")
+    for v in values:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 < float(v) <= MAX_SCALE:
+            raise ValueError(f"each scale must be a number in (0, {MAX_SCALE}], got {v!r} in {scales!r}")
+    values = tuple(float(v) for v in values)
+    if len(set(values)) != len(values):
+        raise ValueError(f"scales must be distinct, got {scales!r}")
+    return values
 
 
 #: Named presets shared by the library, the CLI, the service and the client. The name says the settings.
@@ -96,6 +121,10 @@ PRESETS: dict[str, ExtractConfig] = {
     "glfeat-n1024-r640": ExtractConfig(max_keypoints=1024, resize=640),
     "glfeat-n5000-r1024": ExtractConfig(max_keypoints=5000, resize=1024),
     "glfeat-all-t0.2": ExtractConfig(max_keypoints=None, detection_threshold=0.2),
+    # multi-scale, for large scale changes (wide-baseline matching, zoom): half- and quarter-octave pyramids over one
+    # octave; 1.75x and 2.8x the pixels of single scale
+    "glfeat-ms3-n5000": ExtractConfig(max_keypoints=5000, scales=(1.0, 0.7071, 0.5)),
+    "glfeat-ms5-n5000": ExtractConfig(max_keypoints=5000, scales=(1.0, 0.8409, 0.7071, 0.5946, 0.5)),
 }
 
 

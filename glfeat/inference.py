@@ -91,6 +91,20 @@ def resize_long_edge(image: torch.Tensor, long_edge: int | None) -> tuple[torch.
     return out.clamp_(0.0, 1.0), (w / nw, h / nh)
 
 
+def resize_by(image: torch.Tensor, factor: float) -> tuple[torch.Tensor, tuple[float, float]]:
+    """Resize a (3, H, W) image by ``factor`` (antialiased bilinear; each side rounded, at least 1 pixel).
+
+    Returns:
+        the resized image and the scale ``(sx, sy)`` from its pixels to the input's pixels.
+    """
+    h, w = image.shape[-2:]
+    nh, nw = max(1, round(h * factor)), max(1, round(w * factor))
+    if (nh, nw) == (h, w):
+        return image, (1.0, 1.0)
+    out = F.interpolate(image[None], size=(nh, nw), mode="bilinear", align_corners=False, antialias=True)[0]
+    return out.clamp_(0.0, 1.0), (w / nw, h / nh)
+
+
 def resized_size(height: int, width: int, long_edge: int | None) -> tuple[int, int]:
     """``(height, width)`` after :func:`resize_long_edge` (unchanged when ``long_edge`` is None or already met)."""
     if long_edge is None or max(height, width) == long_edge:

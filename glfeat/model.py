@@ -57,12 +57,15 @@ class PreparedImage:
         scale: ``(sx, sy)`` from network-input pixels to original pixels.
         image_size: ``(width, height)`` of the original image.
         config: this image's extraction options.
+        parts: with several :attr:`ExtractConfig.scales`, one single-scale image per scale (their features are
+            merged); empty for single-scale extraction.
     """
 
     tensor: torch.Tensor
     scale: tuple[float, float]
     image_size: tuple[int, int]
     config: ExtractConfig
+    parts: tuple[PreparedImage, ...] = ()
 
     @property
     def height(self) -> int:
@@ -79,9 +82,16 @@ class PreparedImage:
 
     @property
     def pixels(self) -> int:
-        """Padded network-input pixels."""
+        """Padded network-input pixels (of all scales)."""
+        if self.parts:
+            return sum(p.pixels for p in self.parts)
         h, w = self.key
         return h * w
+
+    @property
+    def units(self) -> tuple[PreparedImage, ...]:
+        """The single-scale images that the network runs on."""
+        return self.parts or (self,)
 
 
 class GLFeat(GLFeatNet):
@@ -192,12 +202,15 @@ class GLFeat(GLFeatNet):
     ):
         """The reference path: the full dense 129-channel map, as in training. Same result as :meth:`extract`."""
         cfg = _merge_config(config, max_keypoints, options)
-        p = self.prepare(image, cfg)
-        with torch.inference_mode(), self._autocast(cfg.precision):
-            maps: DenseMaps = self(inf.pad_batch([p.tensor]).contiguous(memory_format=torch.channels_last))
-        kp, sc = inf.detect(maps.logits[0, 0].float()[: p.height, : p.width], cfg)
-        desc = inf.dense_descriptors(maps.descriptors[0].float(), kp)
-        return Features(inf.map_to_original(kp, p.scale), sc, desc, p.image_size)
+        prepared = self.prepare(image, cfg)
+        out = []
+        for p in prepared.units:
+            with torch.inference_mode(), self._autocast(cfg.precision):
+                maps: DenseMaps = self(inf.pad_batch([p.tensor]).contiguous(memory_format=torch.channels_last))
+            kp, sc = inf.detect(maps.logits[0, 0].float()[: p.height, : p.width], p.config)
+            desc = inf.dense_descriptors(maps.descriptors[0].float(), kp)
+            out.append(Features(inf.map_to_original(kp, p.scale), sc, desc, p.image_size))
+        return merge_scales(out, cfg.max_keypoints)
 
     # ------------------------------------------------------------ the steps, for callers that batch themselves
     def prepare(self, image, config: ExtractConfig | None = None) -> PreparedImage:
@@ -206,7 +219,14 @@ class GLFeat(GLFeatNet):
         tensor = inf.image_to_tensor(image).to(self.device)
         size = (int(tensor.shape[2]), int(tensor.shape[1]))
         tensor, scale = inf.resize_long_edge(tensor, cfg.resize)
-        return PreparedImage(tensor, scale, size, cfg)
+        if cfg.scales == (1.0,):
+            return PreparedImage(tensor, scale, size, cfg)
+        single = cfg.replace(scales=(1.0,))
+        parts = []
+        for s in cfg.scales:
+            t, (sx, sy) = inf.resize_by(tensor, s)
+            parts.append(PreparedImage(t, (scale[0] * sx, scale[1] * sy), size, single))
+        return PreparedImage(tensor, scale, size, cfg, tuple(parts))
 
     def extract_prepared(
         self, items: Sequence[PreparedImage], workers: int = 1, batch_size: int | None = None
@@ -214,7 +234,8 @@ class GLFeat(GLFeatNet):
         """Features of prepared images; each equals :meth:`extract` of that image alone with its own config.
 
         Images are batched only with images of the same padded size (so the network sees exactly the padding it
-        would see alone); detection and description run per image with that image's options.
+        would see alone); detection and description run per image with that image's options. A multi-scale image
+        runs as one image per scale, merged at the end.
 
         Args:
             items: prepared images (any sizes, any configs).
@@ -223,6 +244,9 @@ class GLFeat(GLFeatNet):
                 convolutions scale poorly across threads and stall when a core is shared); on CUDA keep 1.
             batch_size: most images in one network call (``None``: no limit).
         """
+        originals = list(items)
+        owners = [i for i, p in enumerate(originals) for _ in p.units]
+        items = [u for p in originals for u in p.units]
         groups: dict[tuple[int, int, str], list[int]] = {}
         for i, p in enumerate(items):
             groups.setdefault((*p.key, p.config.precision), []).append(i)
@@ -239,7 +263,10 @@ class GLFeat(GLFeatNet):
         for idx, out in zip(idx_groups, outs, strict=True):
             for i, f in zip(idx, out, strict=True):
                 results[i] = f
-        return results  # type: ignore[return-value]
+        per_item: dict[int, list[Features]] = {}
+        for owner, f in zip(owners, results, strict=True):
+            per_item.setdefault(owner, []).append(f)  # type: ignore[arg-type]
+        return [merge_scales(fs, originals[i].config.max_keypoints) for i, fs in sorted(per_item.items())]
 
     def _map(self, fn, jobs: list, workers: int) -> list:
         if workers <= 1 or len(jobs) <= 1:
@@ -283,6 +310,21 @@ class GLFeat(GLFeatNet):
             raise ValueError("precision float16 needs a CUDA device; use bfloat16 on CPU")
         dtype = torch.float16 if precision == "float16" else torch.bfloat16
         return torch.autocast(device_type=device_type, dtype=dtype)
+
+
+def merge_scales(features: list[Features], max_keypoints: int | None) -> Features:
+    """The features of one image detected at several scales: all keypoints, best score first, at most
+    ``max_keypoints``. One set is returned as it is."""
+    if len(features) == 1:
+        return features[0]
+    scores = torch.cat([f.scores for f in features])
+    order = torch.argsort(scores, descending=True, stable=True)[:max_keypoints]
+    return Features(
+        torch.cat([f.keypoints for f in features])[order],
+        scores[order],
+        torch.cat([f.descriptors for f in features])[order],
+        features[0].image_size,
+    )
 
 
 def _merge_config(config: ExtractConfig | None, max_keypoints, options: dict) -> ExtractConfig:

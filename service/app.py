@@ -180,7 +180,14 @@ class Runtime:
                 f"network input of {w} x {h} pixels exceeds max_batch_pixels={self.settings.max_batch_pixels}; "
                 "ask for a smaller resize",
             )
-        return pipeline.prepare(self.model, image, config)
+        prepared = pipeline.prepare(self.model, image, config)
+        if prepared.pixels > self.settings.max_batch_pixels:  # several scales: their inputs together
+            raise ImageError(
+                413,
+                f"multi-scale network inputs of {prepared.pixels} pixels in all (scales {list(config.scales)}) exceed "
+                f"max_batch_pixels={self.settings.max_batch_pixels}; ask for a smaller resize or fewer scales",
+            )
+        return prepared
 
     def _predict(self, items: list[pipeline.Prepared]):
         return pipeline.predict(self.model, items, self.inference_workers, self.network_batch_size)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+import glfeat
 from glfeat.data import data_root, weights_root
 from glfeat.evaluation import (
     METHODS,
@@ -282,6 +283,18 @@ def test_method_registry():
             np.testing.assert_allclose(np.linalg.norm(f.descriptors, axis=1), 1.0, atol=1e-5)
         half = build_extractor(name, max_keypoints=300, resize=130)(image)
         assert half.keypoints[:, 0].max() > 150  # still in original pixels
+
+
+def test_multi_scale_methods_extract_at_their_presets_scales():
+    need(ALIKE_N, "ALIKE-N weights")
+    image = cv2.GaussianBlur(np.random.default_rng(4).integers(0, 256, (160, 224, 3), np.uint8), (0, 0), 1.5)
+    model = glfeat.GLFeat.from_pretrained(ALIKE_N, device="cpu")
+    for name, preset in (("alike-n-ms5", "glfeat-ms5-n5000"),):
+        got = build_extractor(name, max_keypoints=400, device="cpu")(image)
+        want = model.extract(image, max_keypoints=400, scales=glfeat.preset(preset).scales).numpy()
+        np.testing.assert_allclose(got.keypoints, want.keypoints, atol=1e-5)
+        np.testing.assert_allclose(got.descriptors, want.descriptors, atol=1e-5)
+    assert {"glfeat-ms3", "glfeat-ms5"} <= set(METHODS)
 
 
 def test_hpatches_real_sequence_sift_and_alike_n():

@@ -130,18 +130,30 @@ def from_model(name: str, model, max_keypoints: int | None = 5000, **extract_opt
     return Extractor(name, fn, "float")
 
 
-def _glfeat(max_keypoints, weights, device, resize) -> Extractor:
+def _glfeat(max_keypoints, weights, device, resize, **options) -> Extractor:
     from ..model import GLFeat
 
     model = GLFeat.from_pretrained(weights or "default", device=device)
-    return from_model("glfeat", model, max_keypoints, resize=resize)
+    return from_model("glfeat", model, max_keypoints, resize=resize, **options)
 
 
-def _alike_n(max_keypoints, weights, device, resize) -> Extractor:
+def _alike_n(max_keypoints, weights, device, resize, **options) -> Extractor:
     from ..model import GLFeat
 
     model = GLFeat.from_pretrained(weights_root() / "alike-n" / "alike-n.pth", device=device)
-    return from_model("alike-n", model, max_keypoints, resize=resize)
+    return from_model("alike-n", model, max_keypoints, resize=resize, **options)
+
+
+def _multiscale(name: str, factory, preset_name: str):
+    """A network method (``factory``: "glfeat" or "alike-n") at the scales of a multi-scale preset."""
+
+    def build(max_keypoints, weights, device, resize) -> Extractor:
+        from ..config import preset
+
+        ext = factory(max_keypoints, weights, device, resize, scales=preset(preset_name).scales)
+        return Extractor(name, ext.fn, ext.descriptor_kind)
+
+    return build
 
 
 def _opencv(name: str, detector, max_keypoints, resize, post=None, kind="float") -> Extractor:
@@ -197,10 +209,14 @@ def _orb(max_keypoints, weights, device, resize) -> Extractor:
 
 
 #: Method name -> factory ``(max_keypoints, weights, device, resize) -> Extractor``. ``weights`` only matters for
-#: "glfeat" (a GLFeat checkpoint path; ``None`` = the shipped "default" weights).
+#: the "glfeat" methods (a GLFeat checkpoint path; ``None`` = the shipped "default" weights). "glfeat-ms3" and
+#: "glfeat-ms5" are GLFeat at the scales of the presets of those names (single-scale "glfeat" is the paper's).
 METHODS: dict[str, Callable[..., Extractor]] = {
     "glfeat": _glfeat,
+    "glfeat-ms3": _multiscale("glfeat-ms3", _glfeat, "glfeat-ms3-n5000"),
+    "glfeat-ms5": _multiscale("glfeat-ms5", _glfeat, "glfeat-ms5-n5000"),
     "alike-n": _alike_n,
+    "alike-n-ms5": _multiscale("alike-n-ms5", _alike_n, "glfeat-ms5-n5000"),
     "sift": _sift,
     "rootsift": _rootsift,
     "orb": _orb,

@@ -122,6 +122,14 @@ def test_preset(client, model, image):
     )
 
 
+def test_multi_scale_preset(client, model, image):
+    r = client.post("/extract?preset=glfeat-ms3-n5000", content=encode(image), headers={"content-type": "image/png"})
+    assert r.status_code == 200, r.text
+    want = model.extract(image, config=glfeat.preset("glfeat-ms3-n5000")).numpy()
+    assert len(want) > len(model.extract(image, max_keypoints=5000))
+    assert_same_features(wire.decode_extract(r.content), want)
+
+
 def test_descriptor_float16(client, model, image):
     data = encode(image)
     r16 = client.post("/extract?descriptor_dtype=float16", content=data, headers={"content-type": "image/png"})

@@ -140,6 +140,15 @@ def test_resize_past_the_pixel_budget_is_413(model):
     assert status == 413 and "resize" in detail
 
 
+def test_multi_scale_past_the_pixel_budget_is_413(model):
+    """Each scale alone fits the budget (96 x 64 at scale 1 pads to 96 x 64 = 6144), all three together do not."""
+    with serve(Settings(max_delay_ms=1.0, max_batch_pixels=8000), model=model) as c:
+        image = encode(make_image(96, 64))
+        assert c.post("/extract", content=image, headers=PNG).status_code == 200
+        status, detail = _status(c, "/extract?preset=glfeat-ms3-n5000", content=image, headers=PNG)
+    assert status == 413 and "scales" in detail
+
+
 def test_too_many_images_in_a_batch_is_413(client, png):
     body = wire.encode_images([png] * 4)
     assert _status(client, "/extract/batch", content=body, headers={"content-type": wire.MSGPACK})[0] == 413
