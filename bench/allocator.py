@@ -1,0 +1,73 @@
+"""What keeping freed memory in the heap (``glfeat.allocator.retain_freed_memory``) is worth, measured in one run.
+
+    python bench/allocator.py [--threads 1 2] [--images 60] [--precision bfloat16]
+
+Each setting runs in a fresh process, as a service worker starts: load the shipped weights, extract one 640x480 image
+repeatedly through the fast path, report the median ms per image over 5 rounds and the minor page faults per image.
+The baseline is glibc's default malloc in the same run; the ratio is default / retained time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+
+CHILD = """
+import json, resource, sys, time
+import torch
+from extract_speed import glfeat_model, load_image
+from glfeat.allocator import retain_freed_memory
+mode, threads, images, precision = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+if mode == "retained":
+    assert retain_freed_memory()
+torch.set_num_threads(threads)
+model, _ = glfeat_model("cpu")
+image = load_image()
+for _ in range(3):
+    model.extract(image, precision=precision)
+rounds, faults = [], 0
+for _ in range(5):
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    start = time.perf_counter()
+    for _ in range(images // 5):
+        model.extract(image, precision=precision)
+    rounds.append((time.perf_counter() - start) / (images // 5) * 1e3)
+    faults += resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0
+print(json.dumps({"ms": sorted(rounds)[2], "faults": faults / (5 * (images // 5))}))
+"""
+
+
+def run(mode: str, threads: int, images: int, precision: str) -> dict:
+    out = subprocess.run(
+        [sys.executable, "-c", CHILD, mode, str(threads), str(images), precision],
+        capture_output=True, text=True, check=True, cwd=__file__.rsplit("/", 1)[0] or ".",
+        env={"GLFEAT_RETAIN_FREED_MEMORY": "0", **_env()},
+    )  # fmt: skip
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _env() -> dict:
+    import os
+
+    return {k: v for k, v in os.environ.items() if k != "GLFEAT_RETAIN_FREED_MEMORY"}
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--images", type=int, default=60)
+    ap.add_argument("--precision", default="bfloat16")
+    args = ap.parse_args(argv)
+    print(f"640x480, fast path, {args.precision}, fresh process per setting, median of 5 rounds")
+    print(f"{'threads':>7}{'default ms':>12}{'faults/img':>12}{'retained ms':>13}{'faults/img':>12}{'ratio':>8}")
+    for t in args.threads:
+        d = run("default", t, args.images, args.precision)
+        r = run("retained", t, args.images, args.precision)
+        ratio = d["ms"] / r["ms"]
+        print(f"{t:>7}{d['ms']:>12.1f}{d['faults']:>12.0f}{r['ms']:>13.1f}{r['faults']:>12.0f}{ratio:>8.2f}")
+
+
+if __name__ == "__main__":
+    main()
