@@ -8,6 +8,7 @@ from typing import Annotated, Literal
 
 from fastapi import Depends, Header, Query, Request
 from glfeat_client import wire
+from glfeat_client.options import parse_scales
 from starlette.datastructures import UploadFile
 
 from glfeat.config import PRESETS, ExtractConfig, preset
@@ -64,6 +65,7 @@ class ExtractParams:
     remove_borders: int | None = None
     subpixel: bool | None = None
     resize: int | None = None
+    scales: str | None = None
 
     def to_config(self, runtime: Runtime, max_keypoints_limit: int | None = None) -> ExtractConfig:
         """The :class:`ExtractConfig`, checked against the settings' limits (422 when out of range)."""
@@ -82,6 +84,11 @@ class ExtractParams:
             )
             if v is not None
         }
+        if self.scales is not None:
+            try:
+                changes["scales"] = parse_scales(self.scales)
+            except ValueError as err:
+                raise bad_parameter("scales", str(err)) from None
         try:
             config = base.replace(precision=s.precision, **changes)
         except (TypeError, ValueError) as err:
@@ -103,6 +110,7 @@ EXTRACT_PARAMS = (
     "remove_borders",
     "subpixel",
     "resize",
+    "scales",
 )
 
 
@@ -119,8 +127,17 @@ def extract_params(
         int | None,
         Query(ge=32, description="resize the long edge to this many pixels first; keypoints stay in original pixels"),
     ] = None,
+    scales: Annotated[
+        str | None,
+        Query(
+            max_length=200,
+            description="multi-scale extraction: comma-separated image scales in (0, 4], e.g. 1,0.71,0.5 (at most 8)",
+        ),
+    ] = None,
 ) -> ExtractParams:
-    return ExtractParams(preset, max_keypoints, detection_threshold, nms_radius, remove_borders, subpixel, resize)
+    return ExtractParams(
+        preset, max_keypoints, detection_threshold, nms_radius, remove_borders, subpixel, resize, scales
+    )
 
 
 async def read_upload(part, name: str) -> tuple[bytes, str | None]:

@@ -26,7 +26,7 @@ import sys
 import typing
 from pathlib import Path
 
-from .options import ExtractOptions, MatchOptions
+from .options import ExtractOptions, MatchOptions, parse_scales
 
 DEFAULT_URL = "http://127.0.0.1:8000"
 EXIT_OK, EXIT_PARTIAL, EXIT_USAGE, EXIT_SERVICE, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
@@ -39,6 +39,7 @@ HELP = {
     "remove_borders": "drop detections this close to the border (pixels)",
     "subpixel": "sub-pixel keypoint refinement",
     "resize": "long edge of the network input (pixels); keypoints stay in original pixels",
+    "scales": "multi-scale extraction: comma-separated image scales, e.g. 1,0.71,0.5",
     "descriptor_dtype": "descriptors on the wire and on disk: float32 or float16",
     "downscale_upload": "with --resize: downscale on the client before upload (less traffic)",
     "ratio": "Lowe's ratio test, both directions, in (0, 1]",
@@ -61,7 +62,8 @@ def _add_dataclass_flags(parser: argparse.ArgumentParser, cls, skip=()) -> None:
             parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=f.default,
                                 help=HELP.get(f.name))  # fmt: skip
         else:
-            parser.add_argument(flag, dest=f.name, type=base, default=f.default, help=HELP.get(f.name))
+            kind = parse_scales if typing.get_origin(base) is tuple else base
+            parser.add_argument(flag, dest=f.name, type=kind, default=f.default, help=HELP.get(f.name))
 
 
 def _from_args(cls, args: argparse.Namespace):

@@ -143,7 +143,7 @@ class FeaturesWriter:
                     raise ValueError(
                         f"{self.path} holds features not written by glfeat-client; use overwrite or another file"
                     )
-                if have is not None and have != want:
+                if have is not None and not _same_options(have, want):
                     raise ValueError(
                         f"{self.path} was written with options {have}, this run has {want}; "
                         "use the same options, overwrite, or another file"
@@ -379,7 +379,7 @@ class MatchesWriter:
             if matcher is not None:
                 want = json.dumps(matcher, sort_keys=True)
                 have = self.file.attrs.get(ATTR_MATCHER)
-                if have is not None and have != want:
+                if have is not None and not _same_options(have, want):
                     raise ValueError(f"{self.path} was matched with {have}, this run with {want}; overwrite it")
                 if have is None and self.pairs:
                     raise ValueError(f"{self.path} holds matches not written by glfeat-client; overwrite it")
@@ -546,3 +546,9 @@ def _match_on_service(client, todo, cache, writer: MatchesWriter, opts: MatchOpt
         for fut in pending:
             fut.cancel()
         pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _same_options(have: str, want: str) -> bool:
+    """Stored and requested options (JSON) agree; an option that a file predates counts as unset (None)."""
+    old, new = json.loads(have), json.loads(want)
+    return set(old) <= set(new) and all(old.get(k) == v for k, v in new.items())

@@ -30,13 +30,39 @@ def _check_float(name: str, value, low: float, high: float, low_open: bool = Fal
         raise ValueError(f"{name} must be None or in {'(' if low_open else '['}{low}, {high}], got {value!r}")
 
 
+#: most image scales one request may ask for (the server's pixel budget bounds their cost as well)
+MAX_SCALES = 8
+
+
+def parse_scales(value) -> tuple[float, ...]:
+    """Image scales from ``"1,0.71,0.5"`` or a sequence of numbers: each in (0, 4], distinct, at most
+    :data:`MAX_SCALES`."""
+    items = value.split(",") if isinstance(value, str) else value
+    try:
+        scales = tuple(float(v) for v in items if not isinstance(v, bool) and (not isinstance(v, str) or v.strip()))
+    except (TypeError, ValueError):
+        raise ValueError(f"scales must be numbers like '1,0.71,0.5', got {value!r}") from None
+    if isinstance(value, (list, tuple)) and len(scales) != len(value):
+        raise ValueError(f"scales must be numbers, got {value!r}")
+    if not 1 <= len(scales) <= MAX_SCALES:
+        raise ValueError(f"scales must hold 1 to {MAX_SCALES} scales, got {value!r}")
+    if any(not 0.0 < v <= 4.0 for v in scales) or len(set(scales)) != len(scales):
+        raise ValueError(f"scales must be distinct numbers in (0, 4], got {value!r}")
+    return scales
+
+
 def _query(obj) -> dict[str, str]:
     out = {}
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
         if value is None or not f.metadata.get("query", True):
             continue
-        out[f.name] = ("true" if value else "false") if isinstance(value, bool) else str(value)
+        if isinstance(value, bool):
+            out[f.name] = "true" if value else "false"
+        elif isinstance(value, tuple):
+            out[f.name] = ",".join(repr(v) for v in value)
+        else:
+            out[f.name] = str(value)
     return out
 
 
@@ -52,6 +78,8 @@ class ExtractOptions:
         remove_borders: drop detections this close to the border (pixels).
         subpixel: sub-pixel refinement.
         resize: long edge in pixels of the network input; keypoints still come back in original pixels.
+        scales: multi-scale extraction, e.g. ``(1.0, 0.71, 0.5)`` or ``"1,0.71,0.5"``: each scale detected and
+            described, merged by score (the presets ``glfeat-ms3-n5000`` / ``glfeat-ms5-n5000`` hold tested sets).
         descriptor_dtype: ``"float32"`` or ``"float16"`` on the wire (half the bytes); results (and h5 files) keep it.
         downscale_upload: with ``resize``, downscale the image on the client (after its EXIF orientation) and send
             the smaller image, then map keypoints back to original pixels: less upload for large photos, features
@@ -65,6 +93,7 @@ class ExtractOptions:
     remove_borders: int | None = None
     subpixel: bool | None = None
     resize: int | None = None
+    scales: tuple[float, ...] | None = None
     descriptor_dtype: str | None = None
     downscale_upload: bool = dataclasses.field(default=False, metadata={"query": False})
 
@@ -78,6 +107,8 @@ class ExtractOptions:
         if self.subpixel is not None and not isinstance(self.subpixel, bool):
             raise TypeError(f"subpixel must be None, True or False, got {self.subpixel!r}")
         _check_int("resize", self.resize, 32)
+        if self.scales is not None:
+            object.__setattr__(self, "scales", parse_scales(self.scales))
         if self.descriptor_dtype is not None and self.descriptor_dtype not in DESCRIPTOR_DTYPES:
             raise ValueError(
                 f"descriptor_dtype must be None or one of {DESCRIPTOR_DTYPES}, got {self.descriptor_dtype!r}"

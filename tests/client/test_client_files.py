@@ -74,6 +74,22 @@ def test_folder_to_features_h5_in_hloc_layout(reference_h5, client_module, photo
         client_module.extract_many(photo_dir, reference_h5, progress=False, max_keypoints=100)
 
 
+def test_a_file_from_before_an_option_existed_resumes(client_module, photo_dir, reference_h5, tmp_path):
+    """Options added later (here ``scales``) count as unset in a file that predates them; a set one still differs."""
+    import json
+
+    path = tmp_path / "old.h5"
+    shutil.copy(reference_h5, path)
+    with h5py.File(path, "a") as f:
+        stored = json.loads(f.attrs[hloc.ATTR_OPTIONS])
+        del stored["scales"]
+        f.attrs[hloc.ATTR_OPTIONS] = json.dumps(stored, sort_keys=True)
+    again = client_module.extract_many(photo_dir, path, progress=False, **SMALL)
+    assert again.written == [] and again.skipped
+    with pytest.raises(ValueError, match="options"):
+        client_module.extract_many(photo_dir, path, progress=False, scales=(1.0, 0.5), **SMALL)
+
+
 def test_pairs_files(tmp_path):
     names = [f"{i:02d}.jpg" for i in range(6)]
     assert len(hloc.pairs_exhaustive(names)) == 15

@@ -130,6 +130,16 @@ def test_multi_scale_preset(client, model, image):
     assert_same_features(wire.decode_extract(r.content), want)
 
 
+def test_scales_query(client, model, image):
+    r = client.post(
+        "/extract?scales=1,0.5&max_keypoints=300", content=encode(image), headers={"content-type": "image/png"}
+    )
+    assert r.status_code == 200, r.text
+    assert_same_features(
+        wire.decode_extract(r.content), model.extract(image, max_keypoints=300, scales=(1.0, 0.5)).numpy()
+    )
+
+
 def test_descriptor_float16(client, model, image):
     data = encode(image)
     r16 = client.post("/extract?descriptor_dtype=float16", content=data, headers={"content-type": "image/png"})

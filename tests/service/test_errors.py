@@ -181,11 +181,18 @@ def test_too_many_features_for_match_is_413(client):
         "preset=nope",
         "subpixel=maybe",
         "max_keypts=10",  # a typo must not pass silently
+        "scales=abc",
+        "scales=0",
+        "scales=1,1",
+        "scales=5",
+        "scales=" + ",".join(str(0.1 * (i + 1)) for i in range(9)),  # more than 8
     ],
 )
 def test_bad_parameters_are_422(client, png, query):
     status, detail = _status(client, f"/extract?{query}", content=png, headers=PNG)
     assert status == 422, detail
+    if query.startswith("scales"):
+        assert "scales" in str(detail)
 
 
 @pytest.mark.parametrize(
