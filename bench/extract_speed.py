@@ -103,7 +103,8 @@ def main(argv: list[str] | None = None) -> None:
     for p in precisions:
         results[f"glfeat fast {p}"] = rate(lambda p=p: model.extract(tensor, k, precision=p), args.seconds, sync)
         results[f"glfeat dense {p}"] = rate(lambda p=p: model.extract_dense(tensor, k, precision=p), args.seconds, sync)
-    for name in ("glfeat-ms3-n5000", "glfeat-ms5-n5000"):  # multi-scale presets, in the fast CPU/GPU precision
+    # the multi-scale presets, in the fast CPU/GPU precision
+    for name in ("glfeat-ms3-n5000", "glfeat-ms5-n5000", "glfeat-ms7-n5000"):
         cfg = glfeat.preset(name).replace(max_keypoints=k, precision=precisions[1])
         results[f"{name} {precisions[1]}"] = rate(lambda cfg=cfg: model.extract(tensor, config=cfg), args.seconds, sync)
     sift = cv2.SIFT_create(nfeatures=k)

@@ -122,9 +122,10 @@ PRESETS: dict[str, ExtractConfig] = {
     "glfeat-n5000-r1024": ExtractConfig(max_keypoints=5000, resize=1024),
     "glfeat-all-t0.2": ExtractConfig(max_keypoints=None, detection_threshold=0.2),
     # multi-scale, for large scale changes (wide-baseline matching, zoom): half- and quarter-octave pyramids over one
-    # octave; 1.75x and 2.8x the pixels of single scale
+    # octave and one and a half; 1.75x, 2.8x and 3.1x the pixels of single scale
     "glfeat-ms3-n5000": ExtractConfig(max_keypoints=5000, scales=(1.0, 0.7071, 0.5)),
     "glfeat-ms5-n5000": ExtractConfig(max_keypoints=5000, scales=(1.0, 0.8409, 0.7071, 0.5946, 0.5)),
+    "glfeat-ms7-n5000": ExtractConfig(max_keypoints=5000, scales=(1.0, 0.8409, 0.7071, 0.5946, 0.5, 0.4204, 0.3536)),
 }
 
 

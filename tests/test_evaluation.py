@@ -294,7 +294,7 @@ def test_multi_scale_methods_extract_at_their_presets_scales():
         want = model.extract(image, max_keypoints=400, scales=glfeat.preset(preset).scales).numpy()
         np.testing.assert_allclose(got.keypoints, want.keypoints, atol=1e-5)
         np.testing.assert_allclose(got.descriptors, want.descriptors, atol=1e-5)
-    assert {"glfeat-ms3", "glfeat-ms5"} <= set(METHODS)
+    assert {"glfeat-ms3", "glfeat-ms5", "glfeat-ms7", "alike-n-ms7"} <= set(METHODS)
 
 
 def test_hpatches_real_sequence_sift_and_alike_n():

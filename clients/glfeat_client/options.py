@@ -79,7 +79,7 @@ class ExtractOptions:
         subpixel: sub-pixel refinement.
         resize: long edge in pixels of the network input; keypoints still come back in original pixels.
         scales: multi-scale extraction, e.g. ``(1.0, 0.71, 0.5)`` or ``"1,0.71,0.5"``: each scale detected and
-            described, merged by score (the presets ``glfeat-ms3-n5000`` / ``glfeat-ms5-n5000`` hold tested sets).
+            described, merged by score (the presets ``glfeat-ms3-n5000`` / ``-ms5-`` / ``-ms7-`` hold tested sets).
         descriptor_dtype: ``"float32"`` or ``"float16"`` on the wire (half the bytes); results (and h5 files) keep it.
         downscale_upload: with ``resize``, downscale the image on the client (after its EXIF orientation) and send
             the smaller image, then map keypoints back to original pixels: less upload for large photos, features
