@@ -83,12 +83,7 @@ def resize_long_edge(image: torch.Tensor, long_edge: int | None) -> tuple[torch.
     Returns:
         the resized image and the scale ``(sx, sy)`` from resized pixels to original pixels.
     """
-    h, w = image.shape[-2:]
-    nh, nw = resized_size(h, w, long_edge)
-    if (nh, nw) == (h, w):
-        return image, (1.0, 1.0)
-    out = F.interpolate(image[None], size=(nh, nw), mode="bilinear", align_corners=False, antialias=True)[0]
-    return out.clamp_(0.0, 1.0), (w / nw, h / nh)
+    return _resize_to(image, *resized_size(*image.shape[-2:], long_edge))
 
 
 def resize_by(image: torch.Tensor, factor: float) -> tuple[torch.Tensor, tuple[float, float]]:
@@ -98,7 +93,11 @@ def resize_by(image: torch.Tensor, factor: float) -> tuple[torch.Tensor, tuple[f
         the resized image and the scale ``(sx, sy)`` from its pixels to the input's pixels.
     """
     h, w = image.shape[-2:]
-    nh, nw = max(1, round(h * factor)), max(1, round(w * factor))
+    return _resize_to(image, max(1, round(h * factor)), max(1, round(w * factor)))
+
+
+def _resize_to(image: torch.Tensor, nh: int, nw: int) -> tuple[torch.Tensor, tuple[float, float]]:
+    h, w = image.shape[-2:]
     if (nh, nw) == (h, w):
         return image, (1.0, 1.0)
     out = F.interpolate(image[None], size=(nh, nw), mode="bilinear", align_corners=False, antialias=True)[0]
