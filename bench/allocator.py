@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 
@@ -43,15 +44,9 @@ def run(mode: str, threads: int, images: int, precision: str) -> dict:
     out = subprocess.run(
         [sys.executable, "-c", CHILD, mode, str(threads), str(images), precision],
         capture_output=True, text=True, check=True, cwd=__file__.rsplit("/", 1)[0] or ".",
-        env={"GLFEAT_RETAIN_FREED_MEMORY": "0", **_env()},
+        env={**os.environ, "GLFEAT_RETAIN_FREED_MEMORY": "0"},
     )  # fmt: skip
     return json.loads(out.stdout.strip().splitlines()[-1])
-
-
-def _env() -> dict:
-    import os
-
-    return {k: v for k, v in os.environ.items() if k != "GLFEAT_RETAIN_FREED_MEMORY"}
 
 
 def main(argv: list[str] | None = None) -> None:
