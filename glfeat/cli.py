@@ -14,7 +14,9 @@ def _extract(args: argparse.Namespace) -> int:
     import torch
 
     from . import GLFeat, preset
+    from .allocator import retain_unless_disabled
 
+    retain_unless_disabled()  # serve, eval and train apply it in their own entry points
     if args.threads:
         torch.set_num_threads(args.threads)
     model = GLFeat.from_pretrained(args.weights, device=args.device)
@@ -65,10 +67,6 @@ def _info(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] != "serve":  # the service decides by its own setting
-        from .allocator import retain_unless_disabled
-
-        retain_unless_disabled()
     # sub-programs with their own parsers
     if argv and argv[0] == "serve":
         from service.cli import main as serve_main
