@@ -9,11 +9,11 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: install serve test lint format bench clean
 
-$(STAMP): pyproject.toml clients/pyproject.toml
+$(STAMP): pyproject.toml contract/pyproject.toml service/pyproject.toml clients/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q "$(TORCH)"
-	$(BIN)/python -m pip install -q -e "clients/[sfm]" -e ".[test]"
+	$(BIN)/python -m pip install -q -e contract/ -e ".[test]" -e service/ -e "clients/[sfm]"
 	touch $(STAMP)
 
 install: $(STAMP)

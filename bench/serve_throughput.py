@@ -2,7 +2,7 @@
 
 1. in-process ``GLFeat.extract_batch`` throughput on decoded 640x480 images (the baseline), with
    ``batch_size=max_batch_size`` and with ``batch_size=1``;
-2. HTTP throughput of ``python -m service`` (a real uvicorn process on loopback) with 16 concurrent clients sending
+2. HTTP throughput of ``python -m glfeat_service`` (a real uvicorn process on loopback) with 16 concurrent clients sending
    640x480 JPEGs, batching on; ratio to 1.;
 3. the same load with ``--max-batch-size 1`` (batching off); ratio of 2. to 3.;
 4. p50/p95/p99 latency at 1, 4 and 16 concurrent clients (batching on);
@@ -100,11 +100,11 @@ def free_port() -> int:
 
 
 class Server:
-    """``python -m service`` on a free loopback port, stopped (SIGTERM) on exit."""
+    """``python -m glfeat_service`` on a free loopback port, stopped (SIGTERM) on exit."""
 
     def __init__(self, weights: str | None, device: str, threads: int | None, **flags) -> None:
         self.url = f"http://127.0.0.1:{free_port()}"
-        cmd = [sys.executable, "-m", "service", "--port", self.url.rsplit(":", 1)[1], "--log-level", "warning",
+        cmd = [sys.executable, "-m", "glfeat_service", "--port", self.url.rsplit(":", 1)[1], "--log-level", "warning",
                "--device", device]  # fmt: skip
         cmd += ["--weights", weights] if weights else ["--allow-random-weights"]
         if threads:

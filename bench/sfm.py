@@ -67,14 +67,14 @@ def default_weights() -> str:
 
 @contextlib.contextmanager
 def local_server(weights: str, threads: int, log: Path):
-    """``python -m service`` on a free loopback port, until the block ends."""
+    """``python -m glfeat_service`` on a free loopback port, until the block ends."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     env = {**os.environ, "PYTHONPATH": str(ROOT), "GLFEAT_WEIGHTS": weights, "GLFEAT_TORCH_THREADS": str(threads)}
     with open(log, "wb") as out:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "service", "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
+            [sys.executable, "-m", "glfeat_service", "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
             cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
         )  # fmt: skip
         url = f"http://127.0.0.1:{port}"

@@ -56,7 +56,7 @@ COPY service/ /src/service/
 RUN --mount=type=cache,target=/root/.cache/pip \
     pip install --no-deps /src/clients /src \
     && pip check \
-    && python -c "import glfeat, glfeat_client, service.app, service.cli" \
+    && python -c "import glfeat, glfeat_client, glfeat_service.app, glfeat_service.cli" \
     && if [ "${REQUIRE_WEIGHTS}" = "1" ]; then glfeat info --device cpu; fi
 
 # ---------------------------------------------------------------------------------------------------------- runtime
@@ -92,4 +92,4 @@ HEALTHCHECK --interval=15s --timeout=5s --start-period=120s --retries=3 CMD ["gl
 
 # Exec form: the server is PID 1's only child under `docker run --init` (compose: init: true) and gets SIGTERM for a
 # graceful drain. One process, one device per container: scale with more containers, not more workers.
-ENTRYPOINT ["python", "-m", "service"]
+ENTRYPOINT ["python", "-m", "glfeat_service"]

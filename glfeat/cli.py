@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import sys
 from pathlib import Path
@@ -65,13 +66,27 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
+#: Entry-point group through which other distributions add sub-commands (glfeat-service adds ``serve``), so that the
+#: library never imports them.
+COMMANDS_GROUP = "glfeat.commands"
+
+
+def _plugin_commands() -> dict[str, importlib.metadata.EntryPoint]:
+    return {ep.name: ep for ep in importlib.metadata.entry_points(group=COMMANDS_GROUP)}
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     # sub-programs with their own parsers
+    plugins = _plugin_commands()
+    if argv and argv[0] in plugins:
+        return plugins[argv[0]].load()(argv[1:]) or 0
     if argv and argv[0] == "serve":
-        from service.cli import main as serve_main
-
-        return serve_main(argv[1:]) or 0
+        print(
+            "error: `glfeat serve` comes with the service distribution: pip install ./service (glfeat-service)",
+            file=sys.stderr,
+        )
+        return 2
     if argv and argv[0] == "eval":
         from .evaluation.__main__ import main as eval_main
 

@@ -2,14 +2,14 @@
 
 * :class:`GLFeatClient` / :class:`AsyncGLFeatClient`: ``extract``, ``extract_batch``, ``extract_many`` (folders into
   an hloc ``features.h5``, resumable), ``match``, ``info``, ``health``; retries with backoff, several servers.
-* :mod:`glfeat_client.wire`: the versioned wire format, which the service imports too.
+* ``wire``, ``ExtractResult``, ``MatchResult``, ``WireError``, ``ExtractOptions``, ``MatchOptions``: the wire contract
+  (:mod:`glfeat_contract`), which the service and the library import too.
 * :mod:`glfeat_client.hloc`: ``features.h5``, pairs files and ``matches.h5`` as hloc writes them.
 * :mod:`glfeat_client.sfm`: a COLMAP database and reconstruction with pycolmap (extra ``sfm``), and localization
   of new images against it.
 * ``glfeat-client`` (:mod:`glfeat_client.cli`): the same from the shell.
 
-The names below are imported on first use, so ``from glfeat_client import wire`` (what the service does) loads
-numpy and msgpack only.
+The names below are imported on first use, so importing the package alone loads nothing heavy.
 """
 
 from __future__ import annotations
@@ -19,11 +19,11 @@ import importlib
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "wire": ("wire", None),
-    "WIRE_VERSION": ("wire", "WIRE_VERSION"),
-    "ExtractResult": ("wire", "ExtractResult"),
-    "MatchResult": ("wire", "MatchResult"),
-    "WireError": ("wire", "WireError"),
+    "wire": ("glfeat_contract.wire", None),
+    "WIRE_VERSION": ("glfeat_contract.wire", "WIRE_VERSION"),
+    "ExtractResult": ("glfeat_contract.wire", "ExtractResult"),
+    "MatchResult": ("glfeat_contract.wire", "MatchResult"),
+    "WireError": ("glfeat_contract.wire", "WireError"),
     "ExtractOptions": ("options", "ExtractOptions"),
     "MatchOptions": ("options", "MatchOptions"),
     "GLFeatClient": ("client", "GLFeatClient"),
@@ -52,7 +52,7 @@ def __getattr__(name: str):
     if name not in _EXPORTS:
         raise AttributeError(f"module 'glfeat_client' has no attribute {name!r}")
     module, attr = _EXPORTS[name]
-    mod = importlib.import_module(f".{module}", __name__)
+    mod = importlib.import_module(module if "." in module else f".{module}", __name__)
     value = mod if attr is None else getattr(mod, attr)
     globals()[name] = value
     return value

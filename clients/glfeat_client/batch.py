@@ -16,7 +16,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import wire
+from glfeat_contract import wire
 from .errors import ServiceError
 from .images import ImageSource, list_images
 from .options import ExtractOptions

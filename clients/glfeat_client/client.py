@@ -1,6 +1,6 @@
 """HTTP clients of the GLFeat service: :class:`GLFeatClient` (blocking, thread-safe) and :class:`AsyncGLFeatClient`.
 
-Both speak the wire format of :mod:`glfeat_client.wire`, spread requests over one or more servers (a fleet of GPU
+Both speak the wire format of :mod:`glfeat_contract.wire`, spread requests over one or more servers (a fleet of GPU
 servers behind no load balancer: each request goes to the reachable server with the fewest requests in flight), and
 retry with exponential backoff on 502/503/504 and on connection errors. A server that answers 503 with
 ``Retry-After`` is left alone for that long while the others take its requests; with nowhere else to go, the client
@@ -26,7 +26,7 @@ from typing import Any, TypeVar
 
 import httpx
 
-from . import wire
+from glfeat_contract import wire
 from .errors import (
     RETRY_STATUSES,
     GLFeatError,
@@ -515,7 +515,7 @@ class GLFeatClient(_Base):
         image with a feature set is extracted first. Keywords may be match or extraction options.
 
         Returns:
-            :class:`glfeat_client.wire.MatchResult`: matches (M, 2) index pairs, match_scores (M,), and with
+            :class:`glfeat_contract.wire.MatchResult`: matches (M, 2) index pairs, match_scores (M,), and with
             ``geometry`` the model matrix and inlier mask.
         """
         extract_kw, match_kw = split_options(kwargs)

@@ -29,7 +29,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from . import wire
+from glfeat_contract import wire
 from .options import ExtractOptions, MatchOptions
 
 FEATURE_KEYS = ("keypoints", "descriptors", "scores", "image_size")

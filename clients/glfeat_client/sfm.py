@@ -537,7 +537,7 @@ def localize(
 
     Args:
         query: an image (path, bytes, array) — extracted with ``client`` and the options ``features`` was written
-            with — or :class:`~glfeat_client.wire.ExtractResult` features.
+            with — or :class:`~glfeat_contract.wire.ExtractResult` features.
         reconstruction: a ``pycolmap.Reconstruction`` or the folder of one.
         features: the reference ``features.h5`` (keypoint i of an image is its COLMAP point2D i).
         client: a :class:`~glfeat_client.GLFeatClient` to extract (and match) with.

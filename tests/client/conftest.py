@@ -1,4 +1,4 @@
-"""Fixtures of the client tests: a real service process (``python -m service``, ALIKE-N weights) on a loopback port,
+"""Fixtures of the client tests: a real service process (``python -m glfeat_service``, ALIKE-N weights) on a loopback port,
 real images from the data root, and a real loopback HTTP proxy that can answer 503 before forwarding.
 
 The session server runs one image per network call (``--max-batch-size 1``) with one torch thread: batched
@@ -36,7 +36,7 @@ def free_port() -> int:
 
 
 class ServerProcess:
-    """A ``python -m service`` subprocess on a free loopback port; stopped with SIGTERM (then SIGKILL)."""
+    """A ``python -m glfeat_service`` subprocess on a free loopback port; stopped with SIGTERM (then SIGKILL)."""
 
     def __init__(self, weights: Path, *flags: str, log: Path):
         self.port = free_port()
@@ -48,7 +48,7 @@ class ServerProcess:
             "GLFEAT_TORCH_THREADS": "1",
             "GLFEAT_DECODE_WORKERS": "1",
         }
-        cmd = [sys.executable, "-m", "service", "--host", "127.0.0.1", "--port", str(self.port)]
+        cmd = [sys.executable, "-m", "glfeat_service", "--host", "127.0.0.1", "--port", str(self.port)]
         self.log = log
         self._log_file = open(log, "wb")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen(

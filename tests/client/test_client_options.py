@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from glfeat_client import ExtractOptions
 from glfeat_client.cli import build_parser
-from glfeat_client.options import MAX_SCALES, parse_scales
+from glfeat_contract.options import MAX_SCALES, parse_scales
 
 
 @pytest.mark.parametrize("value", [(1, 0.5), [1.0, 0.5], "1,0.5", " 1 , 0.5 "])

@@ -92,7 +92,9 @@ def test_hadolint(hadolint_bin, tmp_path):
     assert result.returncode == 0, result.stdout + result.stderr
     # the same checker on a broken copy: shell-form entrypoint and root user
     broken = tmp_path / "Dockerfile"
-    text = DOCKERFILE.read_text().replace('ENTRYPOINT ["python", "-m", "service"]', "ENTRYPOINT python -m service")
+    text = DOCKERFILE.read_text().replace(
+        'ENTRYPOINT ["python", "-m", "glfeat_service"]', "ENTRYPOINT python -m glfeat_service"
+    )
     broken.write_text(text.replace("USER 10001:10001", "USER root"))
     result = hadolint(hadolint_bin, broken)
     assert result.returncode != 0 and "DL3025" in result.stdout and "DL3002" in result.stdout, result.stdout
@@ -126,7 +128,7 @@ def test_dockerfile_healthcheck_entrypoint_and_port():
     assert "/readyz" in (DOCKER / "healthcheck.py").read_text()
 
     entry = [a for k, a in runtime if k == "ENTRYPOINT"]
-    assert len(entry) == 1 and exec_form(entry[0]) == ["python", "-m", "service"], entry
+    assert len(entry) == 1 and exec_form(entry[0]) == ["python", "-m", "glfeat_service"], entry
     assert not any(k == "CMD" and exec_form(a) is None for k, a in runtime), "CMD must be exec form too"
     assert (REPO / "service" / "__main__.py").is_file() or pytest.skip("service/__main__.py not written yet")
 
@@ -518,7 +520,7 @@ def test_nginx_config(nginx_bin, tmp_path):
     assert result.returncode == 0, result.stderr
     assert "test is successful" in result.stderr
     max_bytes = re.search(r"client_max_body_size (\d+)m;", text).group(1)
-    from service.settings import MiB, Settings
+    from glfeat_service.settings import MiB, Settings
 
     assert int(max_bytes) * MiB == Settings.model_fields["max_bytes"].default, "nginx and the service: same limit"
 

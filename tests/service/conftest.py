@@ -15,7 +15,7 @@ import pytest
 import torch
 
 import glfeat
-from service import Settings, create_app
+from glfeat_service import Settings, create_app
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")
@@ -35,7 +35,7 @@ def _one_torch_thread():
 
 
 def seeded_model() -> glfeat.GLFeat:
-    """The random model ``service.app.load_model`` serves with ``allow_random_weights`` (seed 0)."""
+    """The random model ``glfeat_service.app.load_model`` serves with ``allow_random_weights`` (seed 0)."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
         return glfeat.GLFeat().eval()

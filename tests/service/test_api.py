@@ -6,12 +6,12 @@ import io
 
 import numpy as np
 import pytest
-from glfeat_client import wire
+from glfeat_contract import wire
 from PIL import Image
 
 import glfeat
 from glfeat import match as gmatch
-from service import Settings
+from glfeat_service import Settings
 
 from .conftest import assert_same_features, decoded, encode, make_image, sample, serve
 

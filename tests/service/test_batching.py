@@ -8,10 +8,10 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
-from glfeat_client import wire
+from glfeat_contract import wire
 
-from service import Settings
-from service.batcher import Batcher, DeadlineExceeded, NotRunning, Overloaded
+from glfeat_service import Settings
+from glfeat_service.batcher import Batcher, DeadlineExceeded, NotRunning, Overloaded
 
 from .conftest import WAIT_S, Gate, assert_same_features, encode, make_image, sample, seeded_model, serve
 

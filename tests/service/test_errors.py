@@ -11,11 +11,11 @@ from concurrent.futures import ThreadPoolExecutor
 import msgpack
 import numpy as np
 import pytest
-from glfeat_client import wire
+from glfeat_contract import wire
 
-from service import Settings, create_app
-from service.app import StartupError
-from service.cli import main as cli_main
+from glfeat_service import Settings, create_app
+from glfeat_service.app import StartupError
+from glfeat_service.cli import main as cli_main
 
 from .conftest import WAIT_S, Gate, TestClient, encode, make_image, seeded_model, serve, wait_ready
 

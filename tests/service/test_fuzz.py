@@ -11,7 +11,7 @@ from schemathesis.checks import not_a_server_error  # noqa: E402
 from schemathesis.python import asgi  # noqa: E402
 from schemathesis.transport.serialization import serialize_binary  # noqa: E402
 
-from service import Settings, create_app  # noqa: E402
+from glfeat_service import Settings, create_app  # noqa: E402
 
 from .conftest import seeded_model, wait_ready  # noqa: E402
 

@@ -1,4 +1,4 @@
-"""The service as a real uvicorn process (``python -m service``) on a loopback port."""
+"""The service as a real uvicorn process (``python -m glfeat_service``) on a loopback port."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from glfeat_client import wire
+from glfeat_contract import wire
 
 import glfeat
 
@@ -33,7 +33,7 @@ def start_server(*flags: str, env: dict | None = None) -> tuple[subprocess.Popen
     cmd = [
         sys.executable,
         "-m",
-        "service",
+        "glfeat_service",
         "--host",
         "127.0.0.1",
         "--port",
@@ -74,7 +74,7 @@ def stop(proc: subprocess.Popen) -> int:
 
 @pytest.fixture(scope="module")
 def shipped() -> glfeat.GLFeat:
-    """What ``python -m service`` serves by default: the shipped weights."""
+    """What ``python -m glfeat_service`` serves by default: the shipped weights."""
     return glfeat.GLFeat.from_pretrained("default", device="cpu")
 
 

@@ -9,7 +9,7 @@ import sys
 import msgpack
 import numpy as np
 import pytest
-from glfeat_client import wire
+from glfeat_contract import wire
 
 
 @pytest.mark.parametrize("fmt", wire.FORMATS)
@@ -172,5 +172,5 @@ def test_choose_format(accept, fmt):
 
 
 def test_wire_module_does_not_import_torch():
-    code = "import sys, glfeat_client.wire; sys.exit(1 if 'torch' in sys.modules else 0)"
+    code = "import sys, glfeat_contract.wire; sys.exit(1 if 'torch' in sys.modules else 0)"
     assert subprocess.run([sys.executable, "-c", code], timeout=60).returncode == 0

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 from fastapi import FastAPI
-from glfeat_client import wire
+from glfeat_contract import wire
 
 import glfeat
 from glfeat.config import ExtractConfig

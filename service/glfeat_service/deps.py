@@ -7,8 +7,8 @@ from dataclasses import dataclass
 from typing import Annotated, Literal
 
 from fastapi import Depends, Header, Query, Request
-from glfeat_client import wire
-from glfeat_client.options import parse_scales
+from glfeat_contract import wire
+from glfeat_contract.options import parse_scales
 from starlette.datastructures import UploadFile
 
 from glfeat.config import PRESETS, ExtractConfig, preset

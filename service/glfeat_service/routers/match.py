@@ -9,7 +9,7 @@ from typing import Annotated, Literal
 
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request, Response
-from glfeat_client import wire
+from glfeat_contract import wire
 
 from glfeat import match as gmatch
 

@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, Response
 from fastapi.responses import JSONResponse
-from glfeat_client import wire
+from glfeat_contract import wire
 
 import glfeat
 from glfeat.config import PRESETS

@@ -11,7 +11,7 @@ Failure handling follows LitServe issue #340 (one bad request failed the whole b
 they are queued; when a group raises anyway, each of its jobs is run alone so that only the bad one fails; the loop
 catches everything per iteration and keeps running; every wait has a timeout.
 
-The batcher knows nothing about torch: ``run_batch(payloads) -> results`` does the work (``service.pipeline``).
+The batcher knows nothing about torch: ``run_batch(payloads) -> results`` does the work (``glfeat_service.pipeline``).
 """
 
 from __future__ import annotations

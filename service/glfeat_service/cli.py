@@ -1,4 +1,4 @@
-"""``glfeat serve`` / ``python -m service``: flags mirror the :class:`~service.settings.Settings` fields.
+"""``glfeat serve`` / ``python -m glfeat_service``: flags mirror the :class:`~glfeat_service.settings.Settings` fields.
 
 Every flag is optional; an unset flag keeps the ``GLFEAT_*`` environment value or the default.
 """

@@ -9,7 +9,7 @@ run per image with that image's own options.
 from __future__ import annotations
 
 import numpy as np
-from glfeat_client import wire
+from glfeat_contract import wire
 
 import glfeat
 from glfeat import inference as inf

@@ -17,7 +17,7 @@ import logging
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from glfeat_client.wire import MalformedBody, WireError
+from glfeat_contract.wire import MalformedBody, WireError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .batcher import DeadlineExceeded, NotRunning, Overloaded

@@ -1,7 +1,0 @@
-"""``python -m service [flags]``: the same as ``glfeat serve [flags]``."""
-
-import sys
-
-from .cli import main
-
-sys.exit(main())

@@ -1,0 +1,7 @@
+"""``python -m glfeat_service [flags]``: the same as ``glfeat serve [flags]``."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())
