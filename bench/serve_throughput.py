@@ -2,8 +2,8 @@
 
 1. in-process ``GLFeat.extract_batch`` throughput on decoded 640x480 images (the baseline), with
    ``batch_size=max_batch_size`` and with ``batch_size=1``;
-2. HTTP throughput of ``python -m glfeat_service`` (a real uvicorn process on loopback) with 16 concurrent clients sending
-   640x480 JPEGs, batching on; ratio to 1.;
+2. HTTP throughput of ``python -m glfeat_service`` (a real uvicorn process on loopback) with 16 concurrent clients
+   sending 640x480 JPEGs, batching on; ratio to 1.;
 3. the same load with ``--max-batch-size 1`` (batching off); ratio of 2. to 3.;
 4. p50/p95/p99 latency at 1, 4 and 16 concurrent clients (batching on);
 5. response bytes per image: msgpack float32, msgpack float16 descriptors, JSON.

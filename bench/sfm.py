@@ -45,10 +45,9 @@ import pycolmap
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from glfeat_client import ExtractOptions, GLFeatClient, MatchOptions, sfm  # noqa: E402
-
 from glfeat.data import data_root, weights_root  # noqa: E402
 from glfeat.evaluation.pose import find_scenes, load_scene  # noqa: E402
+from glfeat_client import ExtractOptions, GLFeatClient, MatchOptions, sfm  # noqa: E402
 
 CRITERION = 1.2
 
@@ -74,7 +73,8 @@ def local_server(weights: str, threads: int, log: Path):
     env = {**os.environ, "PYTHONPATH": str(ROOT), "GLFEAT_WEIGHTS": weights, "GLFEAT_TORCH_THREADS": str(threads)}
     with open(log, "wb") as out:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "glfeat_service", "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
+            [sys.executable, "-m", "glfeat_service", "--host", "127.0.0.1", "--port", str(port),
+             "--log-level", "warning"],
             cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
         )  # fmt: skip
         url = f"http://127.0.0.1:{port}"

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from glfeat_contract import wire
+
 from .errors import ServiceError
 from .images import ImageSource, list_images
 from .options import ExtractOptions

@@ -27,6 +27,7 @@ from typing import Any, TypeVar
 import httpx
 
 from glfeat_contract import wire
+
 from .errors import (
     RETRY_STATUSES,
     GLFeatError,

@@ -30,6 +30,7 @@ import h5py
 import numpy as np
 
 from glfeat_contract import wire
+
 from .options import ExtractOptions, MatchOptions
 
 FEATURE_KEYS = ("keypoints", "descriptors", "scores", "image_size")

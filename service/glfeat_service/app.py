@@ -24,10 +24,10 @@ from typing import Any
 import numpy as np
 import torch
 from fastapi import FastAPI
-from glfeat_contract import wire
 
 import glfeat
 from glfeat.config import ExtractConfig
+from glfeat_contract import wire
 
 from . import errors, pipeline
 from .batcher import Batcher, DeadlineExceeded

@@ -7,11 +7,11 @@ from dataclasses import dataclass
 from typing import Annotated, Literal
 
 from fastapi import Depends, Header, Query, Request
-from glfeat_contract import wire
-from glfeat_contract.options import parse_scales
 from starlette.datastructures import UploadFile
 
 from glfeat.config import PRESETS, ExtractConfig, preset
+from glfeat_contract import wire
+from glfeat_contract.options import parse_scales
 
 from .app import Runtime
 from .decode import check_declared_type

@@ -17,8 +17,9 @@ import logging
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from glfeat_contract.wire import MalformedBody, WireError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from glfeat_contract.wire import MalformedBody, WireError
 
 from .batcher import DeadlineExceeded, NotRunning, Overloaded
 from .decode import ImageError

@@ -9,13 +9,13 @@ run per image with that image's own options.
 from __future__ import annotations
 
 import numpy as np
-from glfeat_contract import wire
 
 import glfeat
 from glfeat import inference as inf
 from glfeat.config import ExtractConfig
 from glfeat.features import Features
 from glfeat.model import PreparedImage
+from glfeat_contract import wire
 
 #: One image validated, resized and on the model's device (``key``: its padded size, ``pixels``: padded pixels).
 Prepared = PreparedImage

@@ -1,5 +1,5 @@
-"""Fixtures of the client tests: a real service process (``python -m glfeat_service``, ALIKE-N weights) on a loopback port,
-real images from the data root, and a real loopback HTTP proxy that can answer 503 before forwarding.
+"""Fixtures of the client tests: a real service process (``python -m glfeat_service``, ALIKE-N weights) on a loopback
+port, real images from the data root, and a real loopback HTTP proxy that can answer 503 before forwarding.
 
 The session server runs one image per network call (``--max-batch-size 1``) with one torch thread: batched
 convolutions round differently from single ones (1e-5 px), and the resume tests compare files bit for bit.

@@ -10,6 +10,9 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 import pytest
+from PIL import Image
+
+import glfeat
 from glfeat_client import (
     NO_RETRY,
     AsyncGLFeatClient,
@@ -24,9 +27,6 @@ from glfeat_client import (
     wire,
 )
 from glfeat_client.images import oriented_size
-from PIL import Image
-
-import glfeat
 
 
 def same(a: wire.ExtractResult, b: wire.ExtractResult) -> bool:

@@ -11,9 +11,9 @@ import time
 import h5py
 import numpy as np
 import pytest
-from glfeat_client import BadRequest, hloc
 
 import glfeat.match
+from glfeat_client import BadRequest, hloc
 
 SMALL = {"max_keypoints": 512}
 WAIT_S = 120.0

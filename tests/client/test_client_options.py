@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+
 from glfeat_client import ExtractOptions
 from glfeat_client.cli import build_parser
 from glfeat_contract.options import MAX_SCALES, parse_scales

@@ -11,9 +11,8 @@ import pytest
 
 pycolmap = pytest.importorskip("pycolmap")
 
-from glfeat_client import ExtractOptions, GLFeatClient, hloc, sfm  # noqa: E402
-
 from glfeat.evaluation.pose import load_scene  # noqa: E402
+from glfeat_client import ExtractOptions, GLFeatClient, hloc, sfm  # noqa: E402
 
 SCENE = "Herz-Jesus-P8"
 HELD_OUT = "0004.jpg"

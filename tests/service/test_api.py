@@ -6,11 +6,11 @@ import io
 
 import numpy as np
 import pytest
-from glfeat_contract import wire
 from PIL import Image
 
 import glfeat
 from glfeat import match as gmatch
+from glfeat_contract import wire
 from glfeat_service import Settings
 
 from .conftest import assert_same_features, decoded, encode, make_image, sample, serve

@@ -8,8 +8,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
-from glfeat_contract import wire
 
+from glfeat_contract import wire
 from glfeat_service import Settings
 from glfeat_service.batcher import Batcher, DeadlineExceeded, NotRunning, Overloaded
 

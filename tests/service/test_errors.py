@@ -11,8 +11,8 @@ from concurrent.futures import ThreadPoolExecutor
 import msgpack
 import numpy as np
 import pytest
-from glfeat_contract import wire
 
+from glfeat_contract import wire
 from glfeat_service import Settings, create_app
 from glfeat_service.app import StartupError
 from glfeat_service.cli import main as cli_main

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import httpx
 import pytest
-from glfeat_contract import wire
 
 import glfeat
+from glfeat_contract import wire
 
 from .conftest import WAIT_S, assert_same_features, encode, make_image, sample
 

@@ -9,6 +9,7 @@ import sys
 import msgpack
 import numpy as np
 import pytest
+
 from glfeat_contract import wire
 
 

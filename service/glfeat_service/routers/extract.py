@@ -7,6 +7,7 @@ import time
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, Query, Request, Response
+
 from glfeat_contract import wire
 
 from .. import pipeline

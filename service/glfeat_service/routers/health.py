@@ -6,10 +6,10 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, Response
 from fastapi.responses import JSONResponse
-from glfeat_contract import wire
 
 import glfeat
 from glfeat.config import PRESETS
+from glfeat_contract import wire
 
 from ..app import Runtime
 from ..deps import get_runtime, only_query

@@ -9,9 +9,9 @@ from typing import Annotated, Literal
 
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request, Response
-from glfeat_contract import wire
 
 from glfeat import match as gmatch
+from glfeat_contract import wire
 
 from ..app import Runtime
 from ..deps import (
