@@ -5,7 +5,10 @@ model = glfeat.GLFeat.from_pretrained()
 image = cv2.cvtColor(cv2.imread("a.jpg"), cv2.COLOR_BGR2RGB)
 feats = model.extract(image, max_keypoints=5000).numpy()
 feats.keypoints, feats.scores, feats.descriptors   # (N, 2) x/y pixels, (N,), (N, 128) unit norm
+matches, similarity = glfeat.match.mutual_nn_match(feats.descriptors, other.descriptors)
 """
+
+from . import match
 
 from .config import PRESETS, ExtractConfig, GLFeatConfig, preset
 from .features import Features
@@ -24,5 +27,6 @@ __all__ = [
     "WeightsNotFoundError",
     "__version__",
     "count_parameters",
+    "match",
     "preset",
 ]

@@ -299,8 +299,8 @@ def detect(logits: torch.Tensor, config: ExtractConfig) -> tuple[torch.Tensor, t
     if config.detection_threshold > 0:
         keep = torch.sigmoid(vals) > config.detection_threshold
         ys, xs, vals = ys[keep], xs[keep], vals[keep]
-    if config.max_keypoints is not None and vals.numel() > config.max_keypoints:
-        vals, order = torch.topk(vals, config.max_keypoints)
+    if config.keypoint_limit is not None and vals.numel() > config.keypoint_limit:
+        vals, order = torch.topk(vals, config.keypoint_limit)
     else:
         vals, order = torch.sort(vals, descending=True)
     ys, xs = ys[order], xs[order]

@@ -160,14 +160,14 @@ class GLFeat(GLFeatNet):
 
     # --------------------------------------------------------------- extraction
     def extract(
-        self, image, max_keypoints: int | None = DEFAULT_MAX_KEYPOINTS, config: ExtractConfig | None = None, **options
+        self, image, max_keypoints: int = DEFAULT_MAX_KEYPOINTS, config: ExtractConfig | None = None, **options
     ):
         """Keypoints and descriptors of one image by the fast path.
 
         Args:
             image: H x W x 3 uint8 RGB or H x W grayscale numpy array, or a torch tensor (see
                 :func:`glfeat.inference.image_to_tensor`).
-            max_keypoints: at most this many keypoints, best first; ``None`` for all NMS peaks.
+            max_keypoints: at most this many keypoints, best first; 0 keeps every NMS peak.
             config: an :class:`ExtractConfig` (e.g. a preset); ``max_keypoints`` and ``options`` override it.
             **options: any other :class:`ExtractConfig` field (``detection_threshold``, ``nms_radius``, ``resize``,
                 ``precision``, ...).
@@ -180,7 +180,7 @@ class GLFeat(GLFeatNet):
     def extract_batch(
         self,
         images: Sequence,
-        max_keypoints: int | None = DEFAULT_MAX_KEYPOINTS,
+        max_keypoints: int = DEFAULT_MAX_KEYPOINTS,
         config: ExtractConfig | None = None,
         batch_size: int = 8,
         workers: int = 1,
@@ -198,7 +198,7 @@ class GLFeat(GLFeatNet):
         return self.extract_prepared([self.prepare(im, cfg) for im in images], workers=workers, batch_size=batch_size)
 
     def extract_dense(
-        self, image, max_keypoints: int | None = DEFAULT_MAX_KEYPOINTS, config: ExtractConfig | None = None, **options
+        self, image, max_keypoints: int = DEFAULT_MAX_KEYPOINTS, config: ExtractConfig | None = None, **options
     ):
         """The reference path: the full dense 129-channel map, as in training. Same result as :meth:`extract`."""
         cfg = _merge_config(config, max_keypoints, options)
@@ -210,7 +210,7 @@ class GLFeat(GLFeatNet):
             kp, sc = inf.detect(maps.logits[0, 0].float()[: p.height, : p.width], p.config)
             desc = inf.dense_descriptors(maps.descriptors[0].float(), kp)
             out.append(Features(inf.map_to_original(kp, p.scale), sc, desc, p.image_size))
-        return merge_scales(out, cfg.max_keypoints)
+        return merge_scales(out, cfg.keypoint_limit)
 
     # ------------------------------------------------------------ the steps, for callers that batch themselves
     def prepare(self, image, config: ExtractConfig | None = None) -> PreparedImage:
@@ -266,7 +266,7 @@ class GLFeat(GLFeatNet):
         per_item: dict[int, list[Features]] = {}
         for owner, f in zip(owners, results, strict=True):
             per_item.setdefault(owner, []).append(f)  # type: ignore[arg-type]
-        return [merge_scales(fs, originals[i].config.max_keypoints) for i, fs in sorted(per_item.items())]
+        return [merge_scales(fs, originals[i].config.keypoint_limit) for i, fs in sorted(per_item.items())]
 
     def _map(self, fn, jobs: list, workers: int) -> list:
         if workers <= 1 or len(jobs) <= 1:
@@ -314,7 +314,7 @@ class GLFeat(GLFeatNet):
 
 def merge_scales(features: list[Features], max_keypoints: int | None) -> Features:
     """The features of one image detected at several scales: all keypoints, best score first, at most
-    ``max_keypoints``. One set is returned as it is."""
+    ``max_keypoints`` (``None``: all). One set is returned as it is."""
     if len(features) == 1:
         return features[0]
     scores = torch.cat([f.scores for f in features])
@@ -337,7 +337,7 @@ def _merge_config(config: ExtractConfig | None, max_keypoints, options: dict) ->
         raise TypeError(f"unknown extraction options {unknown}; valid: {sorted(valid)}")
     changes = dict(options)
     if config is None or max_keypoints is not DEFAULT_MAX_KEYPOINTS:
-        changes["max_keypoints"] = None if max_keypoints is None else int(max_keypoints)
+        changes["max_keypoints"] = int(max_keypoints) if isinstance(max_keypoints, _Default) else max_keypoints
     return dataclasses.replace(cfg, **changes) if changes else cfg
 
 

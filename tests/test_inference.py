@@ -56,7 +56,7 @@ def test_features_contract(alike_model, photo_small):
 
 
 def test_nms_radius_and_borders_respected(alike_model, photo_small):
-    cfg = glfeat.ExtractConfig(max_keypoints=None, subpixel=False, nms_radius=3, remove_borders=10)
+    cfg = glfeat.ExtractConfig(max_keypoints=0, subpixel=False, nms_radius=3, remove_borders=10)
     f = alike_model.extract(photo_small, config=cfg).numpy()
     h, w = photo_small.shape[:2]
     kp = f.keypoints
@@ -70,14 +70,16 @@ def test_nms_radius_and_borders_respected(alike_model, photo_small):
 
 
 def test_threshold_and_unlimited(alike_model, photo_small):
-    every = alike_model.extract(photo_small, max_keypoints=None).numpy()
+    every = alike_model.extract(photo_small, max_keypoints=0).numpy()  # 0: every NMS peak
     assert len(every) > 3000
-    strong = alike_model.extract(photo_small, max_keypoints=None, detection_threshold=0.5).numpy()
+    strong = alike_model.extract(photo_small, max_keypoints=0, detection_threshold=0.5).numpy()
     assert 0 < len(strong) < len(every)
     assert strong.scores.min() > 0.5
     np.testing.assert_array_equal(np.sort(strong.scores), np.sort(every.scores[every.scores > 0.5]))
-    none = alike_model.extract(photo_small, max_keypoints=0).numpy()
+    none = alike_model.extract(photo_small, max_keypoints=0, detection_threshold=1.0).numpy()
     assert len(none) == 0 and none.descriptors.shape == (0, 128)
+    with pytest.raises(ValueError, match="0 keeps every NMS peak"):
+        alike_model.extract(photo_small, max_keypoints=None)
 
 
 def test_extract_batch_equals_single_mixed_sizes(alike_model, photo_small, graffiti):
@@ -187,8 +189,8 @@ def test_invariance_to_flip_is_not_assumed_but_translation_by_32_is(alike_model,
     interior keypoints (away from borders), a check of the pad/crop bookkeeping."""
     crop = photo_small[:256, :320]
     shifted = photo_small[32:288, 32:352]
-    a = alike_model.extract(crop, max_keypoints=None, detection_threshold=0.3, subpixel=False).numpy()
-    b = alike_model.extract(shifted, max_keypoints=None, detection_threshold=0.3, subpixel=False).numpy()
+    a = alike_model.extract(crop, max_keypoints=0, detection_threshold=0.3, subpixel=False).numpy()
+    b = alike_model.extract(shifted, max_keypoints=0, detection_threshold=0.3, subpixel=False).numpy()
     pa = {tuple(p) for p in a.keypoints.astype(int) if 64 <= p[0] < 256 and 64 <= p[1] < 192}
     pb = {(x + 32, y + 32) for x, y in b.keypoints.astype(int) if 32 <= x < 224 and 32 <= y < 160}
     assert len(pa) > 20
@@ -238,7 +240,7 @@ def test_extract_prepared_per_image_configs_and_workers(alike_model, photo_small
     configs = [
         glfeat.ExtractConfig(max_keypoints=300),
         glfeat.ExtractConfig(max_keypoints=700, subpixel=False),
-        glfeat.ExtractConfig(max_keypoints=None, detection_threshold=0.4),
+        glfeat.ExtractConfig(max_keypoints=0, detection_threshold=0.4),
         glfeat.ExtractConfig(max_keypoints=500, resize=256),
         glfeat.ExtractConfig(max_keypoints=400, nms_radius=3),
     ]
@@ -262,7 +264,7 @@ def test_detect_ranks_on_logits_where_the_sigmoid_saturates():
     kp, scores = inf.detect(logits, cfg)
     assert kp.tolist() == [[30.0, 30.0], [11.0, 10.0]]
     assert torch.all(scores == 1.0)
-    kp, scores = inf.detect(logits, cfg.replace(max_keypoints=None, detection_threshold=0.5))
+    kp, scores = inf.detect(logits, cfg.replace(max_keypoints=0, detection_threshold=0.5))
     assert kp.tolist() == [[30.0, 30.0], [11.0, 10.0], [30.0, 20.0]]
     np.testing.assert_allclose(scores[-1].item(), 1 / (1 + np.exp(-2.0)), rtol=1e-6)
 
@@ -303,7 +305,7 @@ def test_subpixel_refinement_is_the_soft_argmax_of_the_window(remove_borders):
     """Against a per-keypoint loop, on a random map; remove_borders=0 keeps peaks on the border (windows leave it)."""
     g = torch.Generator().manual_seed(3)
     logits = torch.randn(37, 45, generator=g) * 2
-    cfg = glfeat.ExtractConfig(max_keypoints=None, remove_borders=remove_borders, subpixel_temperature=0.2)
+    cfg = glfeat.ExtractConfig(max_keypoints=0, remove_borders=remove_borders, subpixel_temperature=0.2)
     kp, _ = inf.detect(logits, cfg)
     ints, _ = inf.detect(logits, cfg.replace(subpixel=False))
     assert len(kp) == len(ints) > 20

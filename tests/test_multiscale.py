@@ -42,8 +42,8 @@ def test_multi_scale_is_the_merge_of_single_scale_extractions(alike_model, photo
 
 def test_multi_scale_keeps_keypoints_of_every_scale(alike_model, graffiti):
     """With no cap, every scale's keypoints are there (coarser ones in original pixels, spread over the image)."""
-    single = [alike_model.extract(graffiti, max_keypoints=None, scales=(s,)) for s in SCALES]
-    merged = alike_model.extract(graffiti, max_keypoints=None, scales=SCALES)
+    single = [alike_model.extract(graffiti, max_keypoints=0, scales=(s,)) for s in SCALES]
+    merged = alike_model.extract(graffiti, max_keypoints=0, scales=SCALES)
     assert len(merged) == sum(len(f) for f in single)
     half = single[2].numpy().keypoints
     h, w = graffiti.shape[:2]

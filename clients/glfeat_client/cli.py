@@ -23,47 +23,25 @@ import logging
 import os
 import signal
 import sys
-import typing
 from pathlib import Path
 
-from .options import ExtractOptions, MatchOptions, parse_scales
+from .options import ExtractOptions, MatchOptions, parse_scales, specs
 
 DEFAULT_URL = "http://127.0.0.1:8000"
 EXIT_OK, EXIT_PARTIAL, EXIT_USAGE, EXIT_SERVICE, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
-HELP = {
-    "preset": "server preset name (GET /info lists them); the other options override it",
-    "max_keypoints": "at most this many keypoints per image, best first",
-    "detection_threshold": "minimum detection score in [0, 1]",
-    "nms_radius": "non-maximum suppression radius (pixels)",
-    "remove_borders": "drop detections this close to the border (pixels)",
-    "subpixel": "sub-pixel keypoint refinement",
-    "resize": "long edge of the network input (pixels); keypoints stay in original pixels",
-    "scales": "multi-scale extraction: comma-separated image scales, e.g. 1,0.71,0.5",
-    "descriptor_dtype": "descriptors on the wire and on disk: float32 or float16",
-    "downscale_upload": "with --resize: downscale on the client before upload (less traffic)",
-    "ratio": "Lowe's ratio test, both directions, in (0, 1]",
-    "min_similarity": "drop matches below this cosine similarity",
-    "geometry": "RANSAC on the server: homography or fundamental (only inliers are kept)",
-    "ransac_threshold": "RANSAC inlier threshold (pixels)",
-}
 
-
-def _add_dataclass_flags(parser: argparse.ArgumentParser, cls, skip=()) -> None:
-    hints = typing.get_type_hints(cls)
-    for f in dataclasses.fields(cls):
-        if f.name in skip:
+def _add_option_flags(parser: argparse.ArgumentParser, cls, skip=()) -> None:
+    """One flag per option of ``cls`` (its type, choices and description from :mod:`glfeat_contract.options`)."""
+    for name, (kind, spec) in specs(cls).items():
+        if name in skip:
             continue
-        kind = hints[f.name]
-        args = [a for a in typing.get_args(kind) if a is not type(None)] or [kind]
-        base = args[0]
-        flag = "--" + f.name.replace("_", "-")
-        if base is bool:
-            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=f.default,
-                                help=HELP.get(f.name))  # fmt: skip
+        flag = "--" + name.replace("_", "-")
+        if kind is bool:
+            parser.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=spec.doc)
         else:
-            kind = parse_scales if typing.get_origin(base) is tuple else base
-            parser.add_argument(flag, dest=f.name, type=kind, default=f.default, help=HELP.get(f.name))
+            kind = parse_scales if kind is tuple else kind
+            parser.add_argument(flag, dest=name, type=kind, choices=spec.choices, default=None, help=spec.doc)
 
 
 def _from_args(cls, args: argparse.Namespace):
@@ -101,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="the features.h5 to write or continue")
     p.add_argument("--overwrite", action="store_true", help="start the file afresh")
     _add_client_flags(p)
-    _add_dataclass_flags(p, ExtractOptions)
+    _add_option_flags(p, ExtractOptions)
 
     p = command("pairs", help="a pairs file from the names in a features.h5")
     p.add_argument("features", type=Path)
@@ -115,7 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--local", action="store_true", help="mutual NN here (numpy) instead of the service's /match")
     p.add_argument("--overwrite", action="store_true")
     _add_client_flags(p)
-    _add_dataclass_flags(p, MatchOptions)
+    _add_option_flags(p, MatchOptions)
 
     p = command("sfm", help="images -> COLMAP model (features, matches, database, pycolmap mapping)")
     p.add_argument("images", type=Path)
@@ -127,8 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-mode", choices=("auto", "single", "per_image"), default="auto")
     p.add_argument("--threads", type=int, default=-1, help="COLMAP threads (-1: all cores)")
     _add_client_flags(p)
-    _add_dataclass_flags(p, ExtractOptions)
-    _add_dataclass_flags(p, MatchOptions, skip=("geometry", "ransac_threshold"))
+    _add_option_flags(p, ExtractOptions)
+    _add_option_flags(p, MatchOptions, skip=("geometry", "ransac_threshold"))
 
     p = command("localize", help="query images -> absolute poses in a COLMAP model")
     p.add_argument("queries", type=Path, nargs="+", help="query image files")
@@ -138,7 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--matcher", choices=("service", "local"), default="service")
     p.add_argument("--max-error", type=float, default=12.0, help="RANSAC reprojection threshold (pixels)")
     _add_client_flags(p)
-    _add_dataclass_flags(p, MatchOptions, skip=("geometry", "ransac_threshold"))
+    _add_option_flags(p, MatchOptions, skip=("geometry", "ransac_threshold"))
 
     p = command("info", help="GET /info and /readyz of each server")
     _add_client_flags(p)

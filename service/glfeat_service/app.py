@@ -17,197 +17,19 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import time
-from concurrent.futures import ThreadPoolExecutor
-from typing import Any
 
-import numpy as np
-import torch
 from fastapi import FastAPI
 
 import glfeat
-from glfeat.config import ExtractConfig
 from glfeat_contract import wire
 
-from . import errors, pipeline
-from .batcher import Batcher, DeadlineExceeded
-from .decode import ImageError, Limits, decode_image
-from .metrics import Metrics, MetricsMiddleware
+from . import errors
+from .metrics import MetricsMiddleware
+from .routers import extract, health, match
+from .runtime import Runtime, StartupError
 from .settings import Settings
 
 log = logging.getLogger("glfeat.service")
-
-#: The warm-up image (height, width): small, since the warm-up only has to load kernels and allocate once.
-WARMUP_SIZE = (192, 256)
-
-
-class StartupError(RuntimeError):
-    """The service cannot start (e.g. no weights); the message says what to do."""
-
-
-def load_model(settings: Settings) -> glfeat.GLFeat:
-    """The model the settings ask for, on the chosen device (CUDA when available and not told otherwise)."""
-    device = settings.device or ("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        return glfeat.GLFeat.from_pretrained(settings.weights, device=device)
-    except glfeat.WeightsNotFoundError as err:
-        if settings.weights == "default" and settings.allow_random_weights:
-            log.warning("no shipped weights: serving a RANDOMLY INITIALISED model (GLFEAT_ALLOW_RANDOM_WEIGHTS=1)")
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(0)
-                return glfeat.GLFeat().to(device).eval()
-        raise StartupError(
-            f"{err}. Set GLFEAT_WEIGHTS (or --weights) to a checkpoint path, or GLFEAT_ALLOW_RANDOM_WEIGHTS=1 "
-            "(--allow-random-weights) to serve a randomly initialised model for development; its features are "
-            "meaningless."
-        ) from None
-
-
-class Runtime:
-    """Everything one app holds: settings, model, worker pool, batcher, metrics and readiness."""
-
-    def __init__(self, settings: Settings, model: glfeat.GLFeat | None) -> None:
-        self.settings = settings
-        self.model = model
-        self.metrics = Metrics()
-        self.limits = Limits(settings.max_bytes, settings.max_pixels, settings.max_side)
-        self.pool: ThreadPoolExecutor | None = None
-        self.batcher: Batcher | None = None
-        self.state = "starting"  # starting -> warming up -> ready | failed: ... -> shutting down
-        self.model_info: dict[str, Any] = {}
-        self.inference_workers = 1
-        self.network_batch_size: int | None = None
-        self.torch_threads = 0
-        self._threads_before = 0
-
-    # ----------------------------------------------------------------------------------------------- lifecycle
-    def setup(self) -> None:
-        """Load the model (unless injected), start the pool and the inference thread."""
-        s = self.settings
-        if self.model is None:
-            self.model = load_model(s)
-        self.model.eval()
-        # process-wide torch threads: set here (not at import), restored at shutdown
-        self._threads_before = torch.get_num_threads()
-        cores = self._threads_before
-        if self.model.device.type == "cuda":
-            self.inference_workers = s.inference_workers or 1
-            self.network_batch_size = s.network_batch_size or s.max_batch_size
-        else:  # measured on 2 cores: 1 image per call x 1 worker per core = 4.6x a batch of 8 over 2 intra-op threads
-            self.inference_workers = s.inference_workers or cores
-            self.network_batch_size = s.network_batch_size or 1
-        threads = s.torch_threads or max(1, cores // self.inference_workers)
-        torch.set_num_threads(threads)  # applies to every thread's first parallel region from now on
-        self.torch_threads = threads
-        if s.precision == "float16" and self.model.device.type != "cuda":
-            raise StartupError("precision float16 needs a CUDA device; use bfloat16 or float32 on CPU")
-        self.model_info = {"name": "glfeat", "weights": self.model.weights_name, "version": glfeat.__version__}
-        self.metrics.model_info.info(
-            {**self.model_info, "device": str(self.model.device), "precision": s.precision,
-             "wire_version": str(wire.WIRE_VERSION)}
-        )  # fmt: skip
-        self.pool = ThreadPoolExecutor(s.decode_workers, thread_name_prefix="glfeat-worker")
-        self.batcher = Batcher(
-            self._predict,
-            max_batch_size=s.max_batch_size,
-            max_delay_s=s.max_delay_s,
-            max_batch_pixels=s.max_batch_pixels,
-            max_queue=s.max_queue,
-            on_batch=self.metrics.observe_batch,
-        )
-        self.metrics.bind(self.batcher, self.model.device)
-        self.batcher.start()
-        self.state = "warming up"
-
-    async def warm_up(self) -> None:
-        """One full batch through the whole batching path (prepare, queue, predict); then ready."""
-        try:
-            if self.settings.warmup:
-                rng = np.random.default_rng(0)
-                image = rng.integers(0, 256, (*WARMUP_SIZE, 3), dtype=np.uint8)
-                deadline = time.monotonic() + max(self.settings.request_timeout_s, 300.0)
-                prepared = await self.in_pool(pipeline.prepare, self.model, image, self.config(), deadline=deadline)
-                # a full batch, so that the batcher closes it at once instead of waiting max_delay for more
-                copies = min(self.settings.max_batch_size, self.settings.max_queue)
-                await asyncio.gather(
-                    *(self.batcher.submit(prepared, prepared.key, prepared.pixels, deadline) for _ in range(copies))
-                )
-            if self.state != "warming up":  # shut down meanwhile
-                return
-            self.state = "ready"
-            self.metrics.ready.set(1)
-            log.info("ready: %s on %s (%s)", self.model_info["weights"], self.model.device, self.settings.precision)
-        except Exception as exc:
-            self.state = f"failed: warm-up raised {type(exc).__name__}: {exc}"
-            log.exception("warm-up failed; /readyz stays 503")
-
-    def shutdown(self) -> None:
-        self.state = "shutting down"
-        self.metrics.ready.set(0)
-        if self.batcher is not None:
-            self.batcher.stop(timeout_s=self.settings.request_timeout_s)
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
-        if self._threads_before:
-            torch.set_num_threads(self._threads_before)
-
-    @property
-    def ready(self) -> bool:
-        return self.state == "ready" and self.batcher is not None and self.batcher.running
-
-    # ------------------------------------------------------------------------------------------------- steps
-    def config(self, **options) -> ExtractConfig:
-        """Extraction options of a request on top of the defaults, with the server's precision."""
-        return ExtractConfig(precision=self.settings.precision).replace(**options)
-
-    async def in_pool(self, fn, *args, deadline: float):
-        """Run ``fn(*args)`` in the worker pool, at most until ``deadline`` (504 after)."""
-        loop = asyncio.get_running_loop()
-        try:
-            return await asyncio.wait_for(
-                loop.run_in_executor(self.pool, fn, *args), timeout=max(deadline - time.monotonic(), 0.0)
-            )
-        except TimeoutError:
-            raise DeadlineExceeded("the request deadline passed while decoding or encoding") from None
-
-    def decode_and_prepare(self, data: bytes, content_type: str | None, config: ExtractConfig) -> pipeline.Prepared:
-        """Worker-pool step: bytes -> pixels -> padded network input (all checks before the queue)."""
-        image = decode_image(data, content_type, self.limits)
-        w, h = pipeline.network_input_size(image.shape[1], image.shape[0], config.resize)
-        if w * h > self.settings.max_batch_pixels:
-            raise ImageError(
-                413,
-                f"network input of {w} x {h} pixels exceeds max_batch_pixels={self.settings.max_batch_pixels}; "
-                "ask for a smaller resize",
-            )
-        prepared = pipeline.prepare(self.model, image, config)
-        if prepared.pixels > self.settings.max_batch_pixels:  # several scales: their inputs together
-            raise ImageError(
-                413,
-                f"multi-scale network inputs of {prepared.pixels} pixels in all (scales {list(config.scales)}) exceed "
-                f"max_batch_pixels={self.settings.max_batch_pixels}; ask for a smaller resize or fewer scales",
-            )
-        return prepared
-
-    def _predict(self, items: list[pipeline.Prepared]):
-        return pipeline.predict(self.model, items, self.inference_workers, self.network_batch_size)
-
-    async def extract(
-        self, data: bytes, content_type: str | None, config: ExtractConfig, deadline: float
-    ) -> tuple[glfeat.Features, dict[str, float]]:
-        """One image: decode + prepare in the pool, then batch + predict. Returns numpy features and timings."""
-        start = time.monotonic()
-        prepared = await self.in_pool(self.decode_and_prepare, data, content_type, config, deadline=deadline)
-        decoded = time.monotonic()
-        done = await self.batcher.submit(prepared, prepared.key, prepared.pixels, deadline)
-        features = done.value
-        self.metrics.keypoints.observe(len(features))
-        timings = {
-            "decode_ms": (decoded - start) * 1e3,
-            "queue_ms": done.queue_s * 1e3,
-            "inference_ms": done.inference_s * 1e3,
-        }
-        return features, timings
 
 
 @contextlib.asynccontextmanager
@@ -236,8 +58,6 @@ def create_app(settings: Settings | None = None, model: glfeat.GLFeat | None = N
         settings: defaults to :class:`Settings` read from the ``GLFEAT_*`` environment.
         model: serve this model instead of loading ``settings.weights`` (tests: a seeded random ``GLFeat()``).
     """
-    from .routers import extract, health, match
-
     settings = settings or Settings()
     app = FastAPI(
         title="GLFeat feature-extraction service",

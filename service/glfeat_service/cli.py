@@ -56,7 +56,8 @@ def serve(settings: Settings) -> int:
 
     from glfeat.allocator import retain_freed_memory
 
-    from .app import StartupError, create_app, load_model
+    from .app import create_app
+    from .runtime import StartupError, load_model
 
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if settings.retain_freed_memory and retain_freed_memory():

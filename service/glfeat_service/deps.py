@@ -1,35 +1,45 @@
-"""FastAPI dependencies shared by the routers (each overridable in tests with ``app.dependency_overrides``)."""
+"""FastAPI dependencies shared by the routers, as typed ``Annotated`` aliases (each overridable in tests with
+``app.dependency_overrides``).
+
+The extraction and match query parameters are derived from :mod:`glfeat_contract.options` (names, types, bounds and
+their OpenAPI descriptions are defined there once) and parsed back into its ``ExtractOptions`` / ``MatchOptions``.
+"""
 
 from __future__ import annotations
 
+import inspect
 import time
-from dataclasses import dataclass
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import Depends, Header, Query, Request
 from starlette.datastructures import UploadFile
 
-from glfeat.config import PRESETS, ExtractConfig, preset
+from glfeat.config import ExtractConfig
 from glfeat_contract import wire
-from glfeat_contract.options import parse_scales
+from glfeat_contract.options import PRESETS, ExtractOptions, MatchOptions, OptionError, Spec, specs
 
-from .app import Runtime
 from .decode import check_declared_type
 from .errors import ServiceError, bad_parameter
+from .runtime import Runtime
 
 MULTIPART = "multipart/form-data"
-PresetName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
 
 
 def get_runtime(request: Request) -> Runtime:
     return request.app.state.runtime
 
 
-def ready_runtime(runtime: Annotated[Runtime, Depends(get_runtime)]) -> Runtime:
+RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
+
+
+def ready_runtime(runtime: RuntimeDep) -> Runtime:
     """The runtime, or 503 (``Retry-After``) while the model is loading or warming up, or shutting down."""
     if not runtime.ready:
         raise ServiceError(503, f"not ready: {runtime.state}", {"Retry-After": "1"})
     return runtime
+
+
+ReadyRuntime = Annotated[Runtime, Depends(ready_runtime)]
 
 
 def response_format(accept: Annotated[str | None, Header()] = None) -> str:
@@ -37,9 +47,15 @@ def response_format(accept: Annotated[str | None, Header()] = None) -> str:
     return wire.choose_format(accept)
 
 
-def deadline(runtime: Annotated[Runtime, Depends(get_runtime)]) -> float:
+ResponseFormat = Annotated[str, Depends(response_format)]
+
+
+def deadline(runtime: RuntimeDep) -> float:
     """This request's deadline on the ``time.monotonic()`` clock."""
     return time.monotonic() + runtime.settings.request_timeout_s
+
+
+Deadline = Annotated[float, Depends(deadline)]
 
 
 def only_query(*names: str):
@@ -54,90 +70,77 @@ def only_query(*names: str):
     return check
 
 
-@dataclass(frozen=True)
-class ExtractParams:
-    """Extraction options of a request; unset fields keep the preset's (or the library's) default."""
+# ----------------------------------------------------------------------------------- options as query parameters
+def _query_annotation(name: str, kind: type, spec: Spec) -> Any:
+    """The query parameter of one option: its type, bounds and description for validation and OpenAPI."""
+    if name == "preset":
+        return Annotated[Literal[tuple(PRESETS)] | None, Query(description=spec.doc)]  # type: ignore[valid-type]
+    if kind is tuple:  # scales travel as "1,0.71,0.5"
+        return Annotated[str | None, Query(max_length=200, description=spec.doc)]
+    if spec.choices is not None:
+        return Annotated[Literal[spec.choices] | None, Query(description=spec.doc)]  # type: ignore[valid-type]
+    if kind in (int, float):
+        bounds = {"gt" if spec.low_open else "ge": spec.low, "le": spec.high}
+        bounds = {k: v for k, v in bounds.items() if v is not None}
+        if kind is float:
+            bounds["allow_inf_nan"] = False
+        return Annotated[kind | None, Query(description=spec.doc, **bounds)]
+    return Annotated[kind | None, Query(description=spec.doc)]
 
-    preset: str | None = None
-    max_keypoints: int | None = None
-    detection_threshold: float | None = None
-    nms_radius: int | None = None
-    remove_borders: int | None = None
-    subpixel: bool | None = None
-    resize: int | None = None
-    scales: str | None = None
 
-    def to_config(self, runtime: Runtime, max_keypoints_limit: int | None = None) -> ExtractConfig:
-        """The :class:`ExtractConfig`, checked against the settings' limits (422 when out of range)."""
-        s = runtime.settings
-        limit = max_keypoints_limit or s.max_keypoints_limit
-        base = preset(self.preset) if self.preset else ExtractConfig()
-        changes = {
-            k: v
-            for k, v in (
-                ("max_keypoints", self.max_keypoints),
-                ("detection_threshold", self.detection_threshold),
-                ("nms_radius", self.nms_radius),
-                ("remove_borders", self.remove_borders),
-                ("subpixel", self.subpixel),
-                ("resize", self.resize),
-            )
-            if v is not None
-        }
-        if self.scales is not None:
-            try:
-                changes["scales"] = parse_scales(self.scales)
-            except ValueError as err:
-                raise bad_parameter("scales", str(err)) from None
+def _options_dependency(cls, exclude: tuple[str, ...] = ()):
+    """A dependency whose query parameters are the ``query`` options of ``cls`` (but ``exclude``), returning a
+    ``cls`` instance."""
+    fields = {name: (kind, spec) for name, (kind, spec) in specs(cls).items() if spec.query and name not in exclude}
+
+    def parse(**values: Any):
         try:
-            config = base.replace(precision=s.precision, **changes)
-        except (TypeError, ValueError) as err:
-            raise bad_parameter("options", str(err)) from None
-        if config.max_keypoints is None or config.max_keypoints > limit:
-            if self.max_keypoints is not None:
-                raise bad_parameter("max_keypoints", f"max_keypoints must be at most {limit} on this server")
-            config = config.replace(max_keypoints=limit)  # a default above the server's limit is clamped
-        if config.resize is not None and config.resize > s.max_side:
-            raise bad_parameter("resize", f"resize must be at most {s.max_side} (max_side) on this server")
-        return config
+            return cls(**{k: v for k, v in values.items() if v is not None})
+        except OptionError as err:
+            raise bad_parameter(err.name, str(err)) from None
+
+    parse.__signature__ = inspect.Signature(
+        [
+            inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=None,
+                              annotation=_query_annotation(name, kind, spec))
+            for name, (kind, spec) in fields.items()
+        ],
+        return_annotation=cls,
+    )  # fmt: skip
+    parse.__name__ = f"{cls.__name__.lower()}_query"
+    return parse, tuple(fields)
 
 
-EXTRACT_PARAMS = (
-    "preset",
-    "max_keypoints",
-    "detection_threshold",
-    "nms_radius",
-    "remove_borders",
-    "subpixel",
-    "resize",
-    "scales",
-)
+extract_options, EXTRACT_PARAMS = _options_dependency(ExtractOptions)
+#: /match with images: the extraction options but the descriptors' wire dtype (the server matches in float32)
+pair_options, PAIR_PARAMS = _options_dependency(ExtractOptions, exclude=("descriptor_dtype",))
+match_options, MATCH_PARAMS = _options_dependency(MatchOptions)
+ExtractQuery = Annotated[ExtractOptions, Depends(extract_options)]
+PairQuery = Annotated[ExtractOptions, Depends(pair_options)]
+MatchQuery = Annotated[MatchOptions, Depends(match_options)]
 
 
-def extract_params(
-    preset: Annotated[PresetName | None, Query(description="a named preset; other options override it")] = None,
-    max_keypoints: Annotated[int | None, Query(ge=0, description="at most this many keypoints, best first")] = None,
-    detection_threshold: Annotated[
-        float | None, Query(ge=0.0, le=1.0, allow_inf_nan=False, description="minimum score in [0, 1]")
-    ] = None,
-    nms_radius: Annotated[int | None, Query(ge=0, le=16, description="NMS window radius in pixels")] = None,
-    remove_borders: Annotated[int | None, Query(ge=0, le=512, description="drop peaks this close to a border")] = None,
-    subpixel: Annotated[bool | None, Query(description="sub-pixel refinement (soft-argmax)")] = None,
-    resize: Annotated[
-        int | None,
-        Query(ge=32, description="resize the long edge to this many pixels first; keypoints stay in original pixels"),
-    ] = None,
-    scales: Annotated[
-        str | None,
-        Query(
-            max_length=200,
-            description="multi-scale extraction: comma-separated image scales in (0, 4], e.g. 1,0.71,0.5 (at most 8)",
-        ),
-    ] = None,
-) -> ExtractParams:
-    return ExtractParams(
-        preset, max_keypoints, detection_threshold, nms_radius, remove_borders, subpixel, resize, scales
-    )
+def extract_config(options: ExtractOptions, runtime: Runtime, max_keypoints_limit: int | None = None) -> ExtractConfig:
+    """The library config of a request's options with the server's precision, checked against the settings' limits
+    (422 when out of range). ``max_keypoints=0`` (all peaks) and a preset above the limit get the limit."""
+    s = runtime.settings
+    limit = max_keypoints_limit or s.max_keypoints_limit
+    try:
+        config = ExtractConfig.from_options(options, precision=s.precision)
+    except (TypeError, ValueError) as err:
+        raise bad_parameter(getattr(err, "name", "options"), str(err)) from None
+    if config.max_keypoints == 0 or config.max_keypoints > limit:
+        if options.max_keypoints is not None and options.max_keypoints > limit:
+            raise bad_parameter("max_keypoints", f"max_keypoints must be at most {limit} on this server")
+        config = config.replace(max_keypoints=limit)
+    if config.resize is not None and config.resize > s.max_side:
+        raise bad_parameter("resize", f"resize must be at most {s.max_side} (max_side) on this server")
+    return config
+
+
+def descriptor_dtype(options: ExtractOptions) -> str:
+    """The descriptors' dtype on the wire: the option, else its default."""
+    return options.descriptor_dtype or specs(ExtractOptions)["descriptor_dtype"][1].default
 
 
 async def read_upload(part, name: str) -> tuple[bytes, str | None]:

@@ -4,33 +4,32 @@ from __future__ import annotations
 
 import asyncio
 import time
-from typing import Annotated, Literal
 
-from fastapi import APIRouter, Depends, Query, Request, Response
+from fastapi import APIRouter, Depends, Request, Response
 
 from glfeat_contract import wire
 
 from .. import pipeline
-from ..app import Runtime
 from ..deps import (
     EXTRACT_PARAMS,
     MULTIPART,
-    ExtractParams,
+    Deadline,
+    ExtractQuery,
+    ReadyRuntime,
+    ResponseFormat,
     binary_responses,
-    deadline,
-    extract_params,
+    descriptor_dtype,
+    extract_config,
     image_body_openapi,
     only_query,
     read_single_image,
     read_upload,
-    ready_runtime,
-    response_format,
 )
 from ..errors import ServiceError, bad_parameter
+from ..runtime import Runtime
 
 router = APIRouter(tags=["extract"])
 
-DescriptorDtype = Literal["float32", "float16"]
 HEADERS = {"X-GLFeat-Wire-Version": str(wire.WIRE_VERSION)}
 
 
@@ -43,27 +42,22 @@ def _respond(body: bytes, fmt: str) -> Response:
     summary="Keypoints and descriptors of one image",
     openapi_extra=image_body_openapi(),
     responses=binary_responses("extract result (wire format: keypoints, scores, descriptors, image_size, ...)"),
-    dependencies=[Depends(only_query(*EXTRACT_PARAMS, "descriptor_dtype"))],
+    dependencies=[Depends(only_query(*EXTRACT_PARAMS))],
 )
 async def extract(
-    request: Request,
-    runtime: Annotated[Runtime, Depends(ready_runtime)],
-    params: Annotated[ExtractParams, Depends(extract_params)],
-    fmt: Annotated[str, Depends(response_format)],
-    until: Annotated[float, Depends(deadline)],
-    descriptor_dtype: Annotated[DescriptorDtype, Query(description="dtype of the descriptors on the wire")] = "float32",
+    request: Request, runtime: ReadyRuntime, options: ExtractQuery, fmt: ResponseFormat, until: Deadline
 ) -> Response:
     """One image as the raw body (``Content-Type: image/jpeg|png|webp|tiff|bmp``) or the multipart field ``image``.
 
     Keypoints are always in pixels of the original image (after its EXIF orientation), whatever ``resize`` is.
     """
     start = time.monotonic()
-    config = params.to_config(runtime)
+    config = extract_config(options, runtime)
     with runtime.batcher.admit(1):
         data, content_type = await read_single_image(request, runtime)
         features, timings = await runtime.extract(data, content_type, config, until)
         timings["total_ms"] = (time.monotonic() - start) * 1e3
-        result = pipeline.to_result(features, descriptor_dtype, runtime.model_info, timings)
+        result = pipeline.to_result(features, descriptor_dtype(options), runtime.model_info, timings)
         body = await runtime.in_pool(wire.encode_extract, result, fmt, deadline=until)
     return _respond(body, fmt)
 
@@ -115,15 +109,10 @@ def _check_batch_type(content_type: str | None) -> None:
         }
     },
     responses=binary_responses("batch result: {wire_version, results: [extract result, ...]}"),
-    dependencies=[Depends(only_query(*EXTRACT_PARAMS, "descriptor_dtype"))],
+    dependencies=[Depends(only_query(*EXTRACT_PARAMS))],
 )
 async def extract_batch(
-    request: Request,
-    runtime: Annotated[Runtime, Depends(ready_runtime)],
-    params: Annotated[ExtractParams, Depends(extract_params)],
-    fmt: Annotated[str, Depends(response_format)],
-    until: Annotated[float, Depends(deadline)],
-    descriptor_dtype: Annotated[DescriptorDtype, Query(description="dtype of the descriptors on the wire")] = "float32",
+    request: Request, runtime: ReadyRuntime, options: ExtractQuery, fmt: ResponseFormat, until: Deadline
 ) -> Response:
     """Several images: a msgpack list of encoded image files, or multipart file parts (any field names, in order).
 
@@ -131,7 +120,7 @@ async def extract_batch(
     A bad image fails the request (its index is in the message).
     """
     start = time.monotonic()
-    config = params.to_config(runtime)
+    config = extract_config(options, runtime)
     _check_batch_type(request.headers.get("content-type"))
     with runtime.batcher.admit(1):  # one place while reading; the images themselves are admitted below
         images = await _read_batch(request, runtime)
@@ -148,7 +137,9 @@ async def extract_batch(
                 raise outcome
         total_ms = (time.monotonic() - start) * 1e3
         results = [
-            pipeline.to_result(features, descriptor_dtype, runtime.model_info, {**timings, "total_ms": total_ms})
+            pipeline.to_result(
+                features, descriptor_dtype(options), runtime.model_info, {**timings, "total_ms": total_ms}
+            )
             for features, timings in outcomes
         ]
         body = await runtime.in_pool(wire.encode_batch, results, fmt, deadline=until)

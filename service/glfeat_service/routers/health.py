@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Annotated
-
 from fastapi import APIRouter, Depends, Response
 from fastapi.responses import JSONResponse
 
@@ -11,8 +9,7 @@ import glfeat
 from glfeat.config import PRESETS
 from glfeat_contract import wire
 
-from ..app import Runtime
-from ..deps import get_runtime, only_query
+from ..deps import RuntimeDep, only_query
 
 router = APIRouter(tags=["health"], dependencies=[Depends(only_query())])
 
@@ -27,14 +24,14 @@ async def healthz() -> dict:
     summary="Readiness: weights loaded and a warm-up pass done (503 before, with Retry-After)",
     responses={503: {"description": "not ready yet (starting, warming up, failed or shutting down)"}},
 )
-async def readyz(runtime: Annotated[Runtime, Depends(get_runtime)]):
+async def readyz(runtime: RuntimeDep):
     if runtime.ready:
         return {"status": "ready"}
     return JSONResponse({"status": runtime.state}, status_code=503, headers={"Retry-After": "1"})
 
 
 @router.get("/info", summary="Model, device, precision, batching settings and limits")
-async def info(runtime: Annotated[Runtime, Depends(get_runtime)]) -> dict:
+async def info(runtime: RuntimeDep) -> dict:
     s = runtime.settings
     model = runtime.model
     return {
@@ -74,5 +71,5 @@ async def info(runtime: Annotated[Runtime, Depends(get_runtime)]) -> dict:
 
 
 @router.get("/metrics", summary="Prometheus metrics (text exposition format)")
-async def metrics(runtime: Annotated[Runtime, Depends(get_runtime)]) -> Response:
+async def metrics(runtime: RuntimeDep) -> Response:
     return Response(runtime.metrics.render(), media_type=runtime.metrics.content_type)

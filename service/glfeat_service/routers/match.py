@@ -5,34 +5,35 @@ from __future__ import annotations
 
 import asyncio
 import time
-from typing import Annotated, Literal
 
 import numpy as np
-from fastapi import APIRouter, Depends, Query, Request, Response
+from fastapi import APIRouter, Depends, Request, Response
 
 from glfeat import match as gmatch
 from glfeat_contract import wire
+from glfeat_contract.options import ExtractOptions, MatchOptions, specs
 
-from ..app import Runtime
 from ..deps import (
-    EXTRACT_PARAMS,
+    MATCH_PARAMS,
     MULTIPART,
-    ExtractParams,
+    PAIR_PARAMS,
+    Deadline,
+    MatchQuery,
+    PairQuery,
+    ReadyRuntime,
+    ResponseFormat,
     binary_responses,
-    deadline,
-    extract_params,
+    extract_config,
     image_body_openapi,
     only_query,
     read_upload,
-    ready_runtime,
-    response_format,
 )
 from ..errors import ServiceError, bad_parameter
+from ..runtime import Runtime
 
 router = APIRouter(tags=["match"])
 
-Geometry = Literal["homography", "fundamental"]
-MATCH_PARAMS = ("ratio", "min_similarity", "geometry", "ransac_threshold")
+RANSAC_THRESHOLD = specs(MatchOptions)["ransac_threshold"][1].default
 FLOAT_DTYPES = (np.float16, np.float32, np.float64)
 
 
@@ -47,22 +48,21 @@ def _check_features(f: wire.ExtractResult, name: str, limit: int) -> None:
         raise bad_parameter(name, f"{name} holds NaN or infinite values", "body")
 
 
-def match_features(
-    f0: wire.ExtractResult,
-    f1: wire.ExtractResult,
-    ratio: float | None,
-    min_similarity: float | None,
-    geometry: str | None,
-    ransac_threshold: float,
-) -> wire.MatchResult:
+def match_features(f0: wire.ExtractResult, f1: wire.ExtractResult, options: MatchOptions) -> wire.MatchResult:
     """Worker-pool step: mutual NN (+ ratio, + floor), then optional geometric verification."""
+    geometry = options.geometry
     kp0, kp1 = f0.keypoints.astype(np.float32), f1.keypoints.astype(np.float32)
     matches, scores = gmatch.mutual_nn_match(
-        f0.descriptors.astype(np.float32), f1.descriptors.astype(np.float32), ratio=ratio, min_similarity=min_similarity
+        f0.descriptors.astype(np.float32),
+        f1.descriptors.astype(np.float32),
+        ratio=options.ratio,
+        min_similarity=options.min_similarity,
     )
     matrix = inliers = None
     if geometry is not None:
-        result = gmatch.verify_geometry(kp0, kp1, matches, model=geometry, threshold=ransac_threshold)
+        result = gmatch.verify_geometry(
+            kp0, kp1, matches, model=geometry, threshold=options.ransac_threshold or RANSAC_THRESHOLD
+        )
         matrix, inliers = result.matrix, result.inliers
     return wire.MatchResult(
         keypoints0=kp0,
@@ -77,8 +77,8 @@ def match_features(
     )
 
 
-async def _extract_pair(request: Request, runtime: Runtime, params: ExtractParams, until: float):
-    config = params.to_config(runtime, max_keypoints_limit=runtime.settings.max_match_features)
+async def _extract_pair(request: Request, runtime: Runtime, options: ExtractOptions, until: float):
+    config = extract_config(options, runtime, max_keypoints_limit=runtime.settings.max_match_features)
     with runtime.batcher.admit(2):
         async with request.form(max_files=4, max_fields=8, max_part_size=runtime.settings.max_bytes) as form:
             missing = [f for f in ("image0", "image1") if f not in form]
@@ -121,24 +121,15 @@ async def _extract_pair(request: Request, runtime: Runtime, params: ExtractParam
         }
     },
     responses=binary_responses("match result (keypoints0/1, matches, match_scores, geometry, model_matrix, inliers)"),
-    dependencies=[Depends(only_query(*EXTRACT_PARAMS, *MATCH_PARAMS))],
+    dependencies=[Depends(only_query(*PAIR_PARAMS, *MATCH_PARAMS))],
 )
 async def match(
     request: Request,
-    runtime: Annotated[Runtime, Depends(ready_runtime)],
-    params: Annotated[ExtractParams, Depends(extract_params)],
-    fmt: Annotated[str, Depends(response_format)],
-    until: Annotated[float, Depends(deadline)],
-    ratio: Annotated[
-        float | None, Query(gt=0.0, le=1.0, allow_inf_nan=False, description="Lowe's ratio test (both directions)")
-    ] = None,
-    min_similarity: Annotated[
-        float | None, Query(ge=-1.0, le=1.0, allow_inf_nan=False, description="drop matches below this cosine")
-    ] = None,
-    geometry: Annotated[Geometry | None, Query(description="RANSAC verification (MAGSAC++)")] = None,
-    ransac_threshold: Annotated[
-        float, Query(gt=0.0, le=1000.0, allow_inf_nan=False, description="inlier threshold in pixels")
-    ] = 3.0,
+    runtime: ReadyRuntime,
+    options: PairQuery,
+    match_opts: MatchQuery,
+    fmt: ResponseFormat,
+    until: Deadline,
 ) -> Response:
     """Two images as multipart fields ``image0`` and ``image1`` (extraction options apply to both), or two feature
     sets as ``{"features0": ..., "features1": ...}`` in msgpack or JSON (e.g. two earlier ``/extract`` responses).
@@ -147,7 +138,7 @@ async def match(
     content_type = request.headers.get("content-type")
     base = (content_type or "").split(";", 1)[0].strip().lower()
     if base == MULTIPART:
-        (f0, f1), timings = await _extract_pair(request, runtime, params, until)
+        (f0, f1), timings = await _extract_pair(request, runtime, options, until)
     elif (body_fmt := wire.format_of(content_type)) is not None:
         with runtime.batcher.admit(1):
             body = await request.body()
@@ -168,9 +159,7 @@ async def match(
         )
     with runtime.batcher.admit(1):
         t = time.monotonic()
-        result = await runtime.in_pool(
-            match_features, f0, f1, ratio, min_similarity, geometry, ransac_threshold, deadline=until
-        )
+        result = await runtime.in_pool(match_features, f0, f1, match_opts, deadline=until)
         result.model = runtime.model_info
         result.timings = {
             **timings,
