@@ -9,7 +9,6 @@ matches, similarity = glfeat.match.mutual_nn_match(feats.descriptors, other.desc
 """
 
 from . import match
-
 from .config import PRESETS, ExtractConfig, GLFeatConfig, preset
 from .features import Features
 from .model import GLFeat, WeightsNotFoundError
