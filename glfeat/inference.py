@@ -315,7 +315,7 @@ def detect(logits: torch.Tensor, config: ExtractConfig) -> tuple[torch.Tensor, t
 def _window_max(s: torch.Tensor, r: int) -> torch.Tensor:
     """Max over each pixel's (2r+1)^2 window (outside the map counts as -inf).
 
-    On CPU OpenCV's dilation gives the same values as ``max_pool2d`` about 100x faster (0.2 ms vs 17 ms at 640x480).
+    On CPU OpenCV's dilation gives the same values as ``max_pool2d`` in a fraction of its time.
     """
     if s.device.type == "cpu":
         kernel = np.ones((2 * r + 1, 2 * r + 1), np.uint8)

@@ -7,9 +7,9 @@ inference thread blocks for the first job, then waits at most ``max_delay`` for 
 and ``max_batch_pixels``; it groups the gathered jobs by ``key`` (jobs of one key can share a network call), runs each
 group and resolves every job's future with its own result.
 
-Failure handling follows LitServe issue #340 (one bad request failed the whole batch): payloads are validated before
-they are queued; when a group raises anyway, each of its jobs is run alone so that only the bad one fails; the loop
-catches everything per iteration and keeps running; every wait has a timeout.
+Failure handling (one bad request must not fail the whole batch, a known failure of batching servers): payloads are
+validated before they are queued; when a group raises anyway, each of its jobs is run alone so that only the bad one
+fails; the loop catches everything per iteration and keeps running; every wait has a timeout.
 
 The batcher knows nothing about torch: ``run_batch(payloads) -> results`` does the work (``glfeat_service.pipeline``).
 """

@@ -81,7 +81,7 @@ class Runtime:
         if self.model.device.type == "cuda":
             self.inference_workers = s.inference_workers or 1
             self.network_batch_size = s.network_batch_size or s.max_batch_size
-        else:  # measured on 2 cores: 1 image per call x 1 worker per core = 4.6x a batch of 8 over 2 intra-op threads
+        else:  # one image per call and one worker per core: small convolutions scale poorly over intra-op threads
             self.inference_workers = s.inference_workers or cores
             self.network_batch_size = s.network_batch_size or 1
         threads = s.torch_threads or max(1, cores // self.inference_workers)

@@ -2,20 +2,25 @@
 
 from __future__ import annotations
 
-import importlib.resources
+import os
+import shutil
 import struct
+import subprocess
+import sys
 import time
 import zlib
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
 
+import glfeat
 from glfeat_contract import wire
 from glfeat_service import Settings, create_app
-from glfeat_service.app import StartupError
 from glfeat_service.cli import main as cli_main
+from glfeat_service.runtime import StartupError
 
 from .conftest import WAIT_S, Gate, TestClient, encode, make_image, seeded_model, serve, wait_ready
 
@@ -292,17 +297,19 @@ def test_deadline_is_504_and_the_service_recovers():
 
 
 # ---------------------------------------------------------------------------------------------------- startup
-def _default_weights_shipped() -> bool:
-    return (importlib.resources.files("glfeat") / "weights" / "glfeat.pth").is_file()
-
-
-@pytest.mark.skipif(_default_weights_shipped(), reason="the default weights are shipped: nothing to refuse")
-def test_no_silent_random_weights(capsys):
-    app = create_app(Settings(weights="default", allow_random_weights=False))
-    with pytest.raises(StartupError, match="GLFEAT_ALLOW_RANDOM_WEIGHTS"), TestClient(app):
-        pass
-    assert cli_main(["--port", "0"]) == 2
-    assert "GLFEAT_ALLOW_RANDOM_WEIGHTS" in capsys.readouterr().err
+def test_no_silent_random_weights(tmp_path):
+    """A build of the library without its weights file: the service refuses to start, naming both remedies."""
+    package = Path(glfeat.__file__).parent
+    shutil.copytree(package, tmp_path / "glfeat", ignore=shutil.ignore_patterns("*.pth", "__pycache__"))
+    assert not (tmp_path / "glfeat" / "weights" / "glfeat.pth").exists()
+    env = {**os.environ, "PYTHONPATH": str(tmp_path), "GLFEAT_WEIGHTS": "default"}
+    env.pop("GLFEAT_ALLOW_RANDOM_WEIGHTS", None)
+    done = subprocess.run(
+        [sys.executable, "-m", "glfeat_service", "--port", "0"], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 2, done.stderr
+    assert "GLFEAT_ALLOW_RANDOM_WEIGHTS" in done.stderr and "GLFEAT_WEIGHTS" in done.stderr
+    assert "Traceback" not in done.stderr
 
 
 def test_missing_weights_path_fails_start_up(tmp_path):
