@@ -6,15 +6,13 @@
 #   docker compose up -d                                monitoring only
 #
 # Prometheus: http://localhost:9090 (alerts: /alerts); Grafana: http://localhost:3000 (dashboard "GLFeat service").
-# Until the trained weights ship in glfeat/weights/, smoke-test the stack with
-#   GLFEAT_REQUIRE_WEIGHTS=0 GLFEAT_ALLOW_RANDOM_WEIGHTS=1 docker compose --profile cpu up -d --build
-# (random weights: the features are meaningless).
+# The replicas serve the trained weights inside the image (glfeat/weights/glfeat.pth); to serve another checkpoint,
+# mount it into the containers and set GLFEAT_WEIGHTS to its path there.
 
 name: glfeat
 
 x-glfeat-env: &glfeat-env
   GLFEAT_WEIGHTS: ${GLFEAT_WEIGHTS:-default}
-  GLFEAT_ALLOW_RANDOM_WEIGHTS: ${GLFEAT_ALLOW_RANDOM_WEIGHTS:-0}
   GLFEAT_PRECISION: ${GLFEAT_PRECISION:-float32}
   GLFEAT_MAX_BATCH_SIZE: ${GLFEAT_MAX_BATCH_SIZE:-16}
   GLFEAT_MAX_DELAY_MS: ${GLFEAT_MAX_DELAY_MS:-5}
@@ -41,8 +39,6 @@ x-glfeat: &glfeat
 x-glfeat-gpu-build: &glfeat-gpu-build
   context: .
   dockerfile: docker/Dockerfile
-  args:
-    REQUIRE_WEIGHTS: ${GLFEAT_REQUIRE_WEIGHTS:-1}
 
 services:
   # ------------------------------------------------------------------------------------------------ replicas
@@ -91,7 +87,6 @@ services:
         BASE_IMAGE: ubuntu:24.04
         TORCH_INDEX_URL: https://download.pytorch.org/whl/cpu
         GLFEAT_DEVICE: cpu
-        REQUIRE_WEIGHTS: ${GLFEAT_REQUIRE_WEIGHTS:-1}
     environment:
       <<: *glfeat-env
       GLFEAT_DEVICE: cpu

@@ -11,9 +11,13 @@
 #       --build-arg GLFEAT_DEVICE=cpu .
 #
 # One container runs one server process on one device: give each container one GPU (docker run --gpus device=N, or the
-# compose file's device_ids) and run one container per GPU. The trained weights ship inside the glfeat package
-# (glfeat/weights/glfeat.pth) and so inside the image; the build fails without them unless REQUIRE_WEIGHTS=0 (then
-# run with GLFEAT_WEIGHTS=/path/in/a/volume.pth, or GLFEAT_ALLOW_RANDOM_WEIGHTS=1 for smoke tests only).
+# compose file's device_ids) and run one container per GPU. The trained weights are package data of glfeat
+# (glfeat/weights/glfeat.pth), so they are inside the image; GLFEAT_WEIGHTS=/path/in/a/volume.pth serves another
+# checkpoint instead.
+#
+# The tree holds four distributions, all installed into the image's virtual environment: glfeat-contract (contract/,
+# the wire format and options), glfeat (., the model library), glfeat-service (service/, the server) and
+# glfeat-client (clients/, the client and its command line).
 
 ARG BASE_IMAGE=nvidia/cuda:12.8.1-runtime-ubuntu24.04
 
@@ -22,7 +26,6 @@ FROM ${BASE_IMAGE} AS builder
 
 ARG TORCH_VERSION=2.13.0
 ARG TORCH_INDEX_URL=https://pypi.org/simple
-ARG REQUIRE_WEIGHTS=1
 
 ENV DEBIAN_FRONTEND=noninteractive \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
@@ -40,24 +43,36 @@ RUN apt-get update \
 RUN --mount=type=cache,target=/root/.cache/pip \
     pip install --index-url "${TORCH_INDEX_URL}" "torch==${TORCH_VERSION}"
 
-# 2. the other dependencies, read from the two pyproject files only: code changes do not invalidate this layer.
+# 2. the other dependencies, read from the four pyproject files only (docker/deps.py leaves out torch and the four
+#    in-tree distributions): editing the code or a README does not invalidate this layer.
 COPY docker/deps.py /src/docker/deps.py
-COPY pyproject.toml README.md /src/
-COPY clients/pyproject.toml clients/README.md /src/clients/
+COPY pyproject.toml /src/
+COPY contract/pyproject.toml /src/contract/
+COPY service/pyproject.toml /src/service/
+COPY clients/pyproject.toml /src/clients/
 RUN --mount=type=cache,target=/root/.cache/pip \
-    python /src/docker/deps.py /src/pyproject.toml /src/clients/pyproject.toml > /tmp/requirements.txt \
+    python /src/docker/deps.py /src/contract/pyproject.toml /src/pyproject.toml /src/service/pyproject.toml \
+        /src/clients/pyproject.toml > /tmp/requirements.txt \
     && pip install -r /tmp/requirements.txt
 
-# 3. the source (weights included, see .dockerignore), installed into site-packages, not editable; `glfeat info`
-#    loads the shipped weights, so a build without them (or with a broken checkpoint) fails here.
-COPY clients/glfeat_client/ /src/clients/glfeat_client/
+# 3. the four distributions from the source (weights included, see .dockerignore), into site-packages, not editable,
+#    without dependencies (all installed above; `pip check` proves it). `glfeat serve --help` finds the service's
+#    sub-command through its entry point; `glfeat info` loads the shipped weights, so a broken checkpoint fails the
+#    build here.
+COPY README.md /src/
+COPY contract/README.md /src/contract/
+COPY contract/glfeat_contract/ /src/contract/glfeat_contract/
 COPY glfeat/ /src/glfeat/
-COPY service/ /src/service/
+COPY service/README.md /src/service/
+COPY service/glfeat_service/ /src/service/glfeat_service/
+COPY clients/README.md /src/clients/
+COPY clients/glfeat_client/ /src/clients/glfeat_client/
 RUN --mount=type=cache,target=/root/.cache/pip \
-    pip install --no-deps /src/clients /src \
+    pip install --no-deps /src/contract /src /src/service /src/clients \
     && pip check \
-    && python -c "import glfeat, glfeat_client, glfeat_service.app, glfeat_service.cli" \
-    && if [ "${REQUIRE_WEIGHTS}" = "1" ]; then glfeat info --device cpu; fi
+    && python -c "import glfeat, glfeat_contract, glfeat_client, glfeat_service.app, glfeat_service.cli" \
+    && glfeat serve --help > /dev/null \
+    && glfeat info --device cpu
 
 # ---------------------------------------------------------------------------------------------------------- runtime
 FROM ${BASE_IMAGE} AS runtime
@@ -75,7 +90,8 @@ RUN apt-get update \
 COPY --from=builder /opt/venv /opt/venv
 COPY --chmod=0755 docker/healthcheck.py /usr/local/bin/glfeat-healthcheck
 
-# The service's settings are GLFEAT_* variables (see service/settings.py); override any of them with docker run -e.
+# The service's settings are GLFEAT_* variables (see service/glfeat_service/settings.py); override any of them with
+# docker run -e.
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
@@ -71,7 +72,10 @@ def test_service_distribution_alone_gives_a_glfeat_serve_that_starts(tmp_path, w
                 time.sleep(0.5)
         assert status == 200, log.read_text()[-3000:]
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/info", timeout=5) as r:
-            assert b"glfeat.pth" in r.read()
+            served = json.loads(r.read())["model"]["weights"]
+        import glfeat
+
+        assert served == glfeat.GLFeat.from_pretrained(device="cpu").weights_name  # the shipped weights, not random
     finally:
         proc.terminate()
         proc.wait(timeout=60)

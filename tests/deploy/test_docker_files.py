@@ -1,11 +1,15 @@
 """The deployment files without a Docker engine: real checkers where a registry has one (hadolint for the Dockerfile,
 Docker Compose v2's ``config`` for the compose file, ``nginx -t`` for the balancer), and structural checks in Python
-of what the checkers do not know about (non-root user, health check on /readyz, dependency layer first, weights in
-the image, the replicas that Prometheus scrapes and nginx balances, the Kubernetes manifests).
+of what the checkers do not know about (non-root user, health check on /readyz, dependency layer first, the four
+distributions of the tree installed, each declaring what it imports, weights in the image, the replicas that
+Prometheus scrapes and nginx balances, the Kubernetes manifests).
 """
 
 from __future__ import annotations
 
+import ast
+import configparser
+import importlib.util
 import json
 import os
 import re
@@ -15,6 +19,7 @@ import subprocess
 import sys
 import tomllib
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -29,7 +34,53 @@ NGINX_CONF = DOCKER / "nginx" / "nginx.conf"
 K8S = DOCKER / "k8s"
 PROFILES = ("gpu", "multi-gpu", "cpu")
 CONTAINER_UID = 10001
-SOURCE_DIRS = ("glfeat", "service", "clients/glfeat_client")
+
+
+@dataclass(frozen=True)
+class Distribution:
+    """One of the tree's four distributions: its name, project folder (with pyproject.toml and README.md) and the
+    import package inside it."""
+
+    name: str
+    project: str
+    package: str
+
+    @property
+    def package_dir(self) -> str:
+        return self.package if self.project == "." else f"{self.project}/{self.package}"
+
+    @property
+    def pyproject(self) -> str:
+        return "pyproject.toml" if self.project == "." else f"{self.project}/pyproject.toml"
+
+    @property
+    def readme(self) -> str:
+        return "README.md" if self.project == "." else f"{self.project}/README.md"
+
+    def metadata(self) -> dict:
+        return tomllib.loads((REPO / self.pyproject).read_text())["project"]
+
+
+DISTRIBUTIONS = (
+    Distribution("glfeat-contract", "contract", "glfeat_contract"),
+    Distribution("glfeat", ".", "glfeat"),
+    Distribution("glfeat-service", "service", "glfeat_service"),
+    Distribution("glfeat-client", "clients", "glfeat_client"),
+)
+OWN_PACKAGES = {d.package for d in DISTRIBUTIONS}
+SOURCE_DIRS = tuple(d.package_dir for d in DISTRIBUTIONS)
+PYPROJECTS = tuple(d.pyproject for d in DISTRIBUTIONS)
+#: Import names whose distribution is named otherwise; any other import name maps to itself, normalised.
+IMPORT_TO_DISTRIBUTION = {
+    "cv2": "opencv-python-headless",
+    "PIL": "pillow",
+    "yaml": "pyyaml",
+    "sklearn": "scikit-learn",
+    "skimage": "scikit-image",
+    "multipart": "python-multipart",
+    "python_multipart": "python-multipart",
+    **{d.package: d.name for d in DISTRIBUTIONS},
+}
 
 
 # ---------------------------------------------------------------------------------------------------- Dockerfile
@@ -130,7 +181,9 @@ def test_dockerfile_healthcheck_entrypoint_and_port():
     entry = [a for k, a in runtime if k == "ENTRYPOINT"]
     assert len(entry) == 1 and exec_form(entry[0]) == ["python", "-m", "glfeat_service"], entry
     assert not any(k == "CMD" and exec_form(a) is None for k, a in runtime), "CMD must be exec form too"
-    assert (REPO / "service" / "__main__.py").is_file() or pytest.skip("service/__main__.py not written yet")
+    # `python -m glfeat_service` runs the service package's __main__.py, the one in this tree
+    spec = importlib.util.find_spec("glfeat_service.__main__")
+    assert spec and Path(spec.origin) == REPO / "service" / "glfeat_service" / "__main__.py", spec
 
     env = " ".join(a for k, a in runtime if k == "ENV")
     assert "GLFEAT_HOST=0.0.0.0" in env and "GLFEAT_PORT=8000" in env
@@ -172,9 +225,26 @@ def test_healthcheck_script_probes_readyz(free_port):
     assert closed.returncode == 1  # nothing listening
 
 
+def builder_steps() -> list[tuple[str, str]]:
+    return stages(parse_dockerfile(DOCKERFILE))[0][1]
+
+
+def install_step() -> str:
+    """The builder's RUN that installs the source distributions."""
+    return next(a for k, a in builder_steps() if k == "RUN" and "pip install --no-deps" in a)
+
+
+def load_deps():
+    sys.path.insert(0, str(DOCKER))
+    try:
+        import deps
+    finally:
+        sys.path.remove(str(DOCKER))
+    return deps
+
+
 def test_dependency_layer_comes_before_the_source():
-    builder = stages(parse_dockerfile(DOCKERFILE))[0][1]
-    steps = [(k, a) for k, a in builder if k in ("COPY", "RUN")]
+    steps = [(k, a) for k, a in builder_steps() if k in ("COPY", "RUN")]
 
     def first(pred):
         return next(i for i, (k, a) in enumerate(steps) if pred(k, a))
@@ -182,97 +252,140 @@ def test_dependency_layer_comes_before_the_source():
     torch_step = first(lambda k, a: k == "RUN" and "torch==" in a)
     deps_step = first(lambda k, a: k == "RUN" and "pip install -r" in a)
     source_step = first(lambda k, a: k == "COPY" and any(s.rstrip("/") in SOURCE_DIRS for s in copy_sources(a)))
-    install_step = first(lambda k, a: k == "RUN" and "pip install --no-deps" in a)
-    assert torch_step < deps_step < source_step < install_step
-    before_source = [s for k, a in steps[:source_step] if k == "COPY" for s in copy_sources(a)]
-    assert set(before_source) <= {"docker/deps.py", "pyproject.toml", "README.md", "clients/pyproject.toml",
-                                  "clients/README.md"}, before_source  # fmt: skip
+    install = first(lambda k, a: k == "RUN" and "pip install --no-deps" in a)
+    assert torch_step < deps_step < source_step < install
+    # only the dependency script and the four pyproject files reach the dependency layer: no code, no README
+    before_deps = [s for k, a in steps[:deps_step] if k == "COPY" for s in copy_sources(a)]
+    assert sorted(before_deps) == sorted(["docker/deps.py", *PYPROJECTS]), before_deps
+
+
+def test_image_copies_and_installs_the_four_distributions():
+    """Each distribution lands in /src with the tree's layout (pyproject.toml, README.md for its metadata, its
+    package) and the one `pip install --no-deps` installs all four; the smoke check imports every package."""
+    copied = set()
+    for keyword, args in builder_steps():
+        if keyword != "COPY" or "--from=" in args:
+            continue
+        words = [w for w in shlex.split(args) if not w.startswith("--")]
+        sources, dest = words[:-1], words[-1]
+        for source in sources:
+            path = source.rstrip("/")
+            into_folder = dest.endswith("/") and not (REPO / path).is_dir()
+            image_path = dest + Path(path).name if into_folder else dest
+            assert image_path.rstrip("/") == f"/src/{path}", f"COPY {source} {dest}: not the tree's layout under /src"
+            copied.add(path)
+    words = shlex.split(install_step().split("&&")[0])
+    installed = words[words.index("--no-deps") + 1 :]
+    assert installed == ["/src" if d.project == "." else f"/src/{d.project}" for d in DISTRIBUTIONS], installed
+    for dist in DISTRIBUTIONS:
+        assert dist.metadata()["name"] == dist.name
+        assert {dist.pyproject, dist.readme, dist.package_dir} <= copied, dist.name
+        assert dist.metadata()["readme"] == "README.md"
+    smoke = next(s.strip() for s in install_step().split("&&") if s.strip().startswith("python -c"))
+    imported = {n.split(".")[0] for node in ast.walk(ast.parse(shlex.split(smoke)[2])) if isinstance(node, ast.Import)
+                for n in (a.name for a in node.names)}  # fmt: skip
+    assert imported == OWN_PACKAGES, imported
+
+
+def test_build_checks_pass_on_this_tree():
+    """The checks the image build runs after `pip install` and `pip check` (imports, the `glfeat serve` entry point,
+    `glfeat info` loading the shipped weights) pass here, with the tree's installed distributions."""
+    checks = [s.strip() for s in install_step().split("&&")][2:]
+    assert checks and any(c.startswith("glfeat info") for c in checks), checks
+    glfeat_cli = "import sys; from glfeat.cli import main; sys.exit(main())"
+    for check in checks:
+        argv = shlex.split(check.removesuffix("> /dev/null"))
+        if argv[0] == "python":
+            argv = [sys.executable, *argv[1:]]
+        else:
+            assert argv[0] == "glfeat", check
+            argv = [sys.executable, "-c", glfeat_cli, *argv[1:]]
+        result = subprocess.run(argv, capture_output=True, text=True, timeout=300, cwd=DOCKER, check=False)
+        assert result.returncode == 0, f"{check}: {result.stdout[-2000:]}{result.stderr[-2000:]}"
+        if check.startswith("glfeat serve"):
+            assert result.stdout.startswith("usage: glfeat serve"), result.stdout[:200]
+        if check.startswith("glfeat info"):
+            assert json.loads(result.stdout)["parameters"] > 0
 
 
 def test_deps_script_lists_the_runtime_requirements():
-    sys.path.insert(0, str(DOCKER))
-    try:
-        import deps
-    finally:
-        sys.path.remove(str(DOCKER))
-    reqs = deps.requirements([str(REPO / "pyproject.toml"), str(REPO / "clients" / "pyproject.toml")])
+    deps = load_deps()
+    reqs = deps.requirements([str(REPO / p) for p in PYPROJECTS])
     names = {deps.requirement_name(r) for r in reqs}
-    assert "torch" not in names and "glfeat" not in names and "glfeat-client" not in names
+    in_tree = {d.name for d in DISTRIBUTIONS}
+    assert in_tree == deps.IN_TREE
+    assert not names & ({"torch"} | in_tree), "torch and the in-tree distributions are installed on their own"
+    for dist in DISTRIBUTIONS:  # every other requirement of each distribution, as written
+        wanted = [r for r in dist.metadata()["dependencies"] if deps.requirement_name(r) not in {"torch"} | in_tree]
+        assert set(wanted) <= set(reqs), (dist.name, sorted(set(wanted) - set(reqs)))
     assert {"fastapi", "uvicorn", "numpy", "msgpack", "prometheus-client", "pydantic-settings"} <= names
-    assert {"httpx"} <= names  # from the client's pyproject
-    assert not {"pytest", "ruff"} & names, "test extras must stay out of the image"
+    assert {"httpx", "h5py", "pillow", "opencv-python-headless"} <= names
+    assert not {"pytest", "ruff", "pycolmap"} & names, "test and optional extras stay out of the image"
+    # the in-tree names are dropped even when their own pyproject is not among the files
+    alone = {deps.requirement_name(r) for r in deps.requirements([str(REPO / "service" / "pyproject.toml")])}
+    assert not alone & in_tree and "fastapi" in alone
+
+    # the script as the Dockerfile runs it: on the four pyproject files, one requirement a line
+    command = next(a for k, a in builder_steps() if k == "RUN" and "docker/deps.py" in a)
+    words = shlex.split(command.split("&&")[0].split(">")[0])
+    paths = [w.removeprefix("/src/") for w in words[words.index("/src/docker/deps.py") + 1 :]]
+    assert sorted(paths) == sorted(PYPROJECTS), paths
+    result = subprocess.run(
+        [sys.executable, str(DOCKER / "deps.py"), *paths], capture_output=True, text=True, timeout=60, cwd=REPO,
+        check=False,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.splitlines() == deps.requirements([str(REPO / p) for p in paths])
 
 
-def _third_party_imports(paths: list[Path]) -> dict[str, str]:
-    """Top-level module name -> first file importing it, for absolute imports that are neither the standard
-    library nor the project's own packages."""
-    import ast
+def _imports(path: Path) -> list[tuple[str, bool]]:
+    """(top-level module, imported inside a function) for the absolute imports of a file."""
+    found = []
 
-    own = {"glfeat", "service", "glfeat_client"}
-    found = {}
-    for path in paths:
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
-            if isinstance(node, ast.Import):
-                names = [alias.name for alias in node.names]
-            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-                names = [node.module]
-            else:
-                continue
-            for name in names:
-                top = name.split(".")[0]
-                if top not in sys.stdlib_module_names and top not in own:
-                    found.setdefault(top, str(path.relative_to(REPO)))
+    def visit(node: ast.AST, in_function: bool) -> None:
+        if isinstance(node, ast.Import):
+            found.extend((alias.name.split(".")[0], in_function) for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            found.append((node.module.split(".")[0], in_function))
+        inner = in_function or isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef | ast.Lambda)
+        for child in ast.iter_child_nodes(node):
+            visit(child, inner)
+
+    visit(ast.parse(path.read_text(), str(path)), False)
     return found
 
 
-def _closure(names: set[str], normalise) -> set[str]:
-    """The distributions ``names`` install: themselves and their dependencies (no extras), read from the metadata of
-    this environment."""
-    import importlib.metadata
-
-    todo, seen = list(names), set()
-    while todo:
-        name = todo.pop()
-        if name in seen:
-            continue
-        seen.add(name)
-        try:
-            requires = importlib.metadata.requires(name) or []
-        except importlib.metadata.PackageNotFoundError:
-            continue
-        todo += [normalise(r) for r in requires if "extra ==" not in r.replace('"', "").replace("'", "")]
-    return seen
+def distribution_of(module: str) -> str:
+    return re.sub(r"[-_.]+", "-", IMPORT_TO_DISTRIBUTION.get(module, module)).lower()
 
 
-def test_image_requirements_cover_the_runtime_imports():
-    """Everything the served code imports is installed in the image: the image gets only the requirements of the two
-    pyproject files (plus torch) and their dependencies, not what happens to be in a developer's virtualenv."""
-    import importlib.metadata
-
-    sys.path.insert(0, str(DOCKER))
-    try:
-        import deps
-    finally:
-        sys.path.remove(str(DOCKER))
-    reqs = deps.requirements([str(REPO / "pyproject.toml"), str(REPO / "clients" / "pyproject.toml")])
-    installed = _closure({deps.requirement_name(r) for r in reqs} | {"torch"}, deps.requirement_name)
-    served = [
-        *sorted((REPO / "service").rglob("*.py")),
-        *sorted((REPO / "glfeat").glob("*.py")),  # the package's top level: what the service imports
-        *sorted((REPO / "clients" / "glfeat_client").rglob("*.py")),
-    ]
-    # the client's optional extras (e.g. `sfm` = pycolmap for `glfeat-client sfm`) are client-side tools, imported
-    # only inside the functions that need them; the image does not install them
-    client_meta = tomllib.loads((REPO / "clients" / "pyproject.toml").read_text())["project"]
-    optional = {deps.requirement_name(r) for extra in client_meta.get("optional-dependencies", {}).values()
-                for r in extra}  # fmt: skip
-    distributions = importlib.metadata.packages_distributions()
-    missing = {}
-    for module, where in _third_party_imports(served).items():
-        names = {deps.requirement_name(d) for d in distributions.get(module, [module])}
-        if not names & installed and not (names & optional and where.startswith("clients/")):
-            missing[module] = f"{where} (distribution {sorted(names)})"
-    assert not missing, f"imported by the served code but not a requirement in pyproject.toml: {missing}"
+@pytest.mark.parametrize("dist", DISTRIBUTIONS, ids=lambda d: d.name)
+def test_each_distribution_declares_its_imports(dist):
+    """Every import of a package that is neither the standard library nor the package itself is a requirement of
+    its own distribution's pyproject (another in-tree distribution included), so that installing that distribution
+    alone installs what it imports. A requirement of an optional extra is allowed only where imported inside a
+    function: the package must import without the extra."""
+    deps = load_deps()
+    meta = dist.metadata()
+    declared = {deps.requirement_name(r) for r in meta.get("dependencies", [])}
+    optional = {deps.requirement_name(r) for extra in meta.get("optional-dependencies", {}).values() for r in extra}
+    files = sorted(p for p in (REPO / dist.package_dir).rglob("*.py") if "__pycache__" not in p.parts)
+    assert files, dist.package_dir
+    undeclared, seen = {}, set()
+    for path in files:
+        for module, lazy in _imports(path):
+            if module in sys.stdlib_module_names or module == dist.package or module == "__future__":
+                continue
+            name = distribution_of(module)
+            seen.add(name)
+            if name in declared or (name in optional and lazy):
+                continue
+            where = "inside a function, from an extra" if name in optional else "not a requirement"
+            undeclared.setdefault(module, f"{path.relative_to(REPO)} ({name}: {where})")
+    assert not undeclared, f"{dist.name} ({dist.pyproject}) imports what it does not require: {undeclared}"
+    assert seen, f"no third-party imports found in {dist.package_dir}"
+    if dist.name in ("glfeat-contract", "glfeat-client"):  # the torch-free distributions
+        assert not {"torch", "glfeat", "glfeat-service"} & declared, declared
 
 
 # -------------------------------------------------------------------------------------------------- .dockerignore
@@ -331,28 +444,49 @@ def test_dockerignore_keeps_what_the_dockerfile_copies_and_the_weights():
             assert (REPO / source).exists(), f"COPY {source}: no such file in the repository"
             probe = source.rstrip("/")
             if (REPO / probe).is_dir():
-                files = [p for p in (REPO / probe).rglob("*.py") if "__pycache__" not in p.parts][:1]
+                files = [p for p in (REPO / probe).rglob("*.py") if "__pycache__" not in p.parts]
                 assert files, f"no Python files under {probe}"
-                probe = files[0].relative_to(REPO).as_posix()
-            assert in_build_context(probe, rules), f"{probe} (COPY {source}) is excluded by .dockerignore"
+                for file in files:
+                    rel = file.relative_to(REPO).as_posix()
+                    assert in_build_context(rel, rules), f"{rel} (COPY {source}) is excluded by .dockerignore"
+            else:
+                assert in_build_context(probe, rules), f"{probe} (COPY {source}) is excluded by .dockerignore"
+    for dist in DISTRIBUTIONS:
+        for path in (dist.pyproject, dist.readme):
+            assert in_build_context(path, rules), f"{path} ({dist.name}) must be in the build context"
     assert in_build_context("glfeat/weights/glfeat.pth", rules), "the shipped weights must reach the image"
-    assert in_build_context("glfeat/weights/LICENSE", rules)
+    assert in_build_context("glfeat/weights/LICENSE-ALIKE-N", rules)
     excluded_paths = [
         ".venv/bin/python",
         ".git/HEAD",
         "tests/test_network.py",
         "glfeat/__pycache__/model.cpython-311.pyc",
+        "service/glfeat_service/__pycache__/app.cpython-311.pyc",
+        "contract/glfeat_contract.egg-info/PKG-INFO",
+        "service/glfeat_service.egg-info/PKG-INFO",
+        "clients/glfeat_client.egg-info/PKG-INFO",
         "runs/x/ckpt.pth",
         "data.h5",
         "docs/deployment.md",
+        "bench/sfm.py",
+        "Makefile",
     ]
     for excluded in excluded_paths:
         assert not in_build_context(excluded, rules), f"{excluded} must stay out of the build context"
 
 
-def test_build_context_installs_the_service_and_the_weights(tmp_path):
-    """What the image's `pip install --no-deps /src/clients /src` does, on a copy of exactly the build context that
-    .dockerignore lets through: the wheels hold the service (routers included), the wire format and the weights."""
+def _wheel_files(wheel: Path) -> tuple[set[str], str, str]:
+    """(file names, dist-info folder, METADATA text) of a wheel."""
+    with zipfile.ZipFile(wheel) as zf:
+        names = set(zf.namelist())
+        (dist_info,) = {n.split("/")[0] for n in names if n.split("/")[0].endswith(".dist-info")}
+        return names, dist_info, zf.read(f"{dist_info}/METADATA").decode()
+
+
+def test_build_context_installs_the_four_distributions_and_the_weights(tmp_path):
+    """What the image's `pip install --no-deps /src/contract /src /src/service /src/clients` installs, built as wheels
+    from a copy of exactly the build context that .dockerignore lets through: each wheel holds its own package and
+    nothing else, glfeat the shipped weights, glfeat-service its routers and the `glfeat serve` entry point."""
     rules = dockerignore_rules()
     context = tmp_path / "context"
     for root, dirs, files in os.walk(REPO):
@@ -362,46 +496,65 @@ def test_build_context_installs_the_service_and_the_weights(tmp_path):
             if in_build_context(rel, rules):
                 (context / rel).parent.mkdir(parents=True, exist_ok=True)
                 shutil.copy2(REPO / rel, context / rel)
-    weights = context / "glfeat" / "weights" / "glfeat.pth"
-    if not weights.is_file():  # the trained weights are not shipped yet: a stand-in proves the path is packaged
-        weights.parent.mkdir(parents=True, exist_ok=True)
-        weights.write_bytes(b"stand-in")
+    assert (context / "glfeat" / "weights" / "glfeat.pth").is_file()
     out = tmp_path / "wheels"
-    for project in (context / "clients", context):
-        result = subprocess.run(
-            [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out), str(project)],
-            capture_output=True, text=True, timeout=300, check=False,
-        )  # fmt: skip
-        assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    (server,) = out.glob("glfeat-*.whl")
-    (client,) = out.glob("glfeat_client-*.whl")
-    with zipfile.ZipFile(server) as zf:
-        names = set(zf.namelist())
+    projects = [str(context / d.project) for d in DISTRIBUTIONS]
+    result = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out), *projects],
+        capture_output=True, text=True, timeout=600, check=False,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    wheels = {}
+    for dist in DISTRIBUTIONS:
+        (wheel,) = out.glob(f"{dist.name.replace('-', '_')}-*.whl")
+        wheels[dist.name] = _wheel_files(wheel)
+        names, dist_info, _ = wheels[dist.name]
+        foreign = {n for n in names if n.split("/")[0] not in (dist.package, dist_info)}
+        assert not foreign, f"{dist.name}: files outside its package {dist.package}: {sorted(foreign)[:5]}"
+        sources = {
+            p.relative_to(REPO / dist.project).as_posix()
+            for p in (REPO / dist.package_dir).rglob("*.py")
+            if "__pycache__" not in p.parts
+        }
+        assert sources <= names, f"{dist.name}: missing {sorted(sources - names)}"
+
+    names, _, _ = wheels["glfeat"]
     assert "glfeat/weights/glfeat.pth" in names
-    assert {"service/__main__.py", "service/app.py", "service/cli.py", "service/metrics.py"} <= names
-    routers = {p.relative_to(REPO).as_posix() for p in (REPO / "service" / "routers").glob("*.py")}
-    assert routers and routers <= names
-    assert not any(n.startswith(("tests/", "docker/", "bench/")) for n in names)
-    with zipfile.ZipFile(client) as zf:
-        assert "glfeat_client/wire.py" in zf.namelist()
+    (server,) = out.glob("glfeat-*.whl")
+    with zipfile.ZipFile(server) as zf:
+        assert zf.read("glfeat/weights/glfeat.pth") == (REPO / "glfeat" / "weights" / "glfeat.pth").read_bytes()
+
+    names, dist_info, metadata = wheels["glfeat-service"]
+    assert {"glfeat_service/__main__.py", "glfeat_service/app.py", "glfeat_service/cli.py"} <= names
+    assert {"glfeat_service/routers/extract.py", "glfeat_service/routers/health.py"} <= names
+    (service_wheel,) = out.glob("glfeat_service-*.whl")
+    with zipfile.ZipFile(service_wheel) as zf:
+        entry_points = configparser.ConfigParser()
+        entry_points.read_string(zf.read(f"{dist_info}/entry_points.txt").decode())
+    assert entry_points["glfeat.commands"]["serve"] == "glfeat_service.cli:main"
+    assert entry_points["console_scripts"]["glfeat-serve"] == "glfeat_service.cli:main"
+    requires = set(re.findall(r"^Requires-Dist: ([\w.-]+)", metadata, re.M))
+    assert {"glfeat", "glfeat-contract", "torch", "fastapi"} <= requires
+
+    for torch_free in ("glfeat-contract", "glfeat-client"):
+        _, _, metadata = wheels[torch_free]
+        requires = {r.lower() for r in re.findall(r"^Requires-Dist: ([\w.-]+)(?!.*extra ==)", metadata, re.M)}
+        assert not {"torch", "glfeat", "glfeat-service"} & requires, (torch_free, requires)
+    assert {"glfeat_contract/wire.py", "glfeat_contract/options.py"} <= wheels["glfeat-contract"][0]
 
 
 def test_weights_reach_the_image():
-    """The weights are package data of glfeat (so `pip install /src` puts them in site-packages), and the build
-    fails without them unless REQUIRE_WEIGHTS=0: `glfeat info` loads the shipped weights."""
-    import tomllib
-
+    """The weights are in the tree and package data of glfeat (so `pip install /src` puts them in site-packages),
+    and the build always runs `glfeat info`, which loads them."""
     with open(REPO / "pyproject.toml", "rb") as f:
         package_data = tomllib.load(f)["tool"]["setuptools"]["package-data"]["glfeat"]
     assert "weights/*.pth" in package_data
-    builder = stages(parse_dockerfile(DOCKERFILE))[0][1]
-    args = {a.split("=")[0]: a.split("=", 1)[1] for k, a in builder if k == "ARG" and "=" in a}
-    assert args.get("REQUIRE_WEIGHTS") == "1"
-    install = next(a for k, a in builder if k == "RUN" and "pip install --no-deps" in a)
-    assert '"${REQUIRE_WEIGHTS}" = "1"' in install and "glfeat info" in install
     from glfeat.model import SHIPPED_WEIGHTS
 
-    assert SHIPPED_WEIGHTS["default"] == "glfeat.pth"
+    assert (REPO / "glfeat" / "weights" / SHIPPED_WEIGHTS["default"]).is_file()
+    steps = [s.strip() for s in install_step().split("&&")]
+    assert any(s.startswith("glfeat info") for s in steps), "the build must load the shipped weights"
+    assert not any(s.startswith("if ") for s in steps), "no build variant skips the weights check"
 
 
 # ------------------------------------------------------------------------------------------------------- compose

@@ -1,8 +1,7 @@
 """A real Prometheus (Debian's package) scrapes a real service process with the project's scrape config and rules;
 every PromQL expression of the Grafana dashboard and of the alert rules is evaluated through Prometheus's HTTP API.
 
-- the service: ``python -m glfeat_service`` on a free loopback port, random weights (GLFEAT_ALLOW_RANDOM_WEIGHTS=1),
-  CPU;
+- the service: ``python -m glfeat_service`` on a free loopback port, the shipped weights, CPU;
 - Prometheus: its own process on another free loopback port (never the package's 9090 service), a temporary storage
   folder, and a copy of docker/prometheus/prometheus.yml whose discovery is replaced by the service's address and
   whose intervals are 1 s, so that a few seconds give several scrapes and rule evaluations;
@@ -103,7 +102,6 @@ def service(workdir, free_port):
         GLFEAT_HOST="127.0.0.1",
         GLFEAT_PORT=str(port),
         GLFEAT_DEVICE="cpu",
-        GLFEAT_ALLOW_RANDOM_WEIGHTS="1",
         GLFEAT_TORCH_THREADS="1",
         GLFEAT_DECODE_WORKERS="2",
         GLFEAT_MAX_BATCH_SIZE="4",
