@@ -8,8 +8,8 @@
 4. p50/p95/p99 latency at 1, 4 and 16 concurrent clients (batching on);
 5. response bytes per image: msgpack float32, msgpack float16 descriptors, JSON.
 
-    .venv/bin/python bench/serve_throughput.py                     # ALIKE-N weights from ../shared/weights if present
-    .venv/bin/python bench/serve_throughput.py --duration 10 --device cuda
+    .venv/bin/python bench/serve_throughput.py                     # ALIKE-N of --shared-weights if present
+    .venv/bin/python bench/serve_throughput.py --duration 10 --device cuda --data DIR --shared-weights DIR
 
 Only loopback traffic; every loop is bounded by ``--duration`` seconds and ``--max-requests``.
 """
@@ -35,13 +35,16 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from shared_paths import add_path_flags  # noqa: E402
+
 import glfeat  # noqa: E402
-from glfeat.data import data_root, weights_root  # noqa: E402
+from glfeat.data import alike_n_checkpoint  # noqa: E402
 
 
-def load_images(count: int, size=(640, 480)) -> list[np.ndarray]:
-    """``count`` real photos (resized to ``size``) from the data folder, else textured synthetic images."""
-    files = sorted((data_root() / "photos").rglob("*.jpg"))[:count]
+def load_images(data: Path, count: int, size=(640, 480)) -> list[np.ndarray]:
+    """``count`` real photos (resized to ``size``) from ``photos/`` of the data root ``data``, else textured
+    synthetic images."""
+    files = sorted((data / "photos").rglob("*.jpg"))[:count]
     images = []
     for f in files:
         bgr = cv2.imread(str(f), cv2.IMREAD_COLOR)
@@ -217,16 +220,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-requests", type=int, default=5000, help="cap per phase")
     ap.add_argument("--max-keypoints", type=int, default=5000)
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    add_path_flags(ap)
     args = ap.parse_args(argv)
 
     weights = args.weights
     if weights is None:
-        alike = weights_root() / "alike-n" / "alike-n.pth"
+        alike = alike_n_checkpoint(args.shared_weights)
         weights = str(alike) if alike.is_file() else None
     if args.threads:
         torch.set_num_threads(args.threads)
     model = glfeat.GLFeat.from_pretrained(weights, device=args.device) if weights else glfeat.GLFeat().to(args.device)
-    images = load_images(args.images)
+    images = load_images(args.data, args.images)
     bodies = [jpeg(im) for im in images]
     query = f"?max_keypoints={args.max_keypoints}"
     figures: dict = {
@@ -292,9 +296,9 @@ def main(argv: list[str] | None = None) -> int:
     figures["ratio_batching_on_vs_off"] = on["images_per_s"] / max(off["images_per_s"], 1e-9)
     figures["load_average_end"] = os.getloadavg()[0]
     print()
-    print(f"HTTP / in-process extract_batch : {figures['ratio_http_vs_in_process']:.2f}  (target >= 0.8)")
+    print(f"HTTP / in-process extract_batch : {figures['ratio_http_vs_in_process']:.2f}")
     print(f"best HTTP / best in-process     : {figures['ratio_http_vs_best_in_process']:.2f}  (any in-process mode)")
-    print(f"batching on / max_batch_size=1  : {figures['ratio_batching_on_vs_off']:.2f}  (target >= 1.5 on CPU)")
+    print(f"batching on / max_batch_size=1  : {figures['ratio_batching_on_vs_off']:.2f}")
     print("latency ms (batching on):")
     for clients in ("1", "4", str(args.clients)):
         r = figures["latency"][clients]

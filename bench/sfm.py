@@ -19,8 +19,9 @@ the others: centre error after the robust alignment of the references, rotation 
     .venv/bin/python bench/sfm.py --url http://127.0.0.1:8000 --scenes Herz-Jesus-P8 --json sfm.json
     .venv/bin/python bench/sfm.py --weights /path/to/checkpoint.pth --max-keypoints 8192
 
-The criterion of the issue: GLFeat registers every image, as SIFT does, with a median centre error at most 1.2x
-SIFT's (the ``ok`` column).
+The ``ok`` column: GLFeat registers every image, as SIFT does, with a median centre error at most ``CRITERION``
+times SIFT's; the exit status is 1 when a scene is not ``ok``. Scenes come from ``--root``, default
+``posed/strecha`` of ``--data``; the ALIKE-N fallback from ``--shared-weights``.
 """
 
 from __future__ import annotations
@@ -45,7 +46,9 @@ import pycolmap
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from glfeat.data import data_root, weights_root  # noqa: E402
+from shared_paths import add_path_flags  # noqa: E402
+
+from glfeat.data import alike_n_checkpoint  # noqa: E402
 from glfeat.evaluation.pose import find_scenes, load_scene  # noqa: E402
 from glfeat_client import ExtractOptions, GLFeatClient, MatchOptions, sfm  # noqa: E402
 
@@ -53,12 +56,12 @@ CRITERION = 1.2
 
 
 # ------------------------------------------------------------------------------------------------------ server
-def default_weights() -> str:
-    """The shipped default weights when this build has them, else the ALIKE-N checkpoint of the shared folder."""
+def default_weights(shared_weights: Path) -> str:
+    """The shipped default weights when this build has them, else the ALIKE-N checkpoint of ``shared_weights``."""
     shipped = importlib.resources.files("glfeat") / "weights" / "glfeat.pth"
     if shipped.is_file():
         return "default"
-    alike = weights_root() / "alike-n" / "alike-n.pth"
+    alike = alike_n_checkpoint(shared_weights)
     if alike.is_file():
         return str(alike)
     raise SystemExit("no weights: the default ones are not shipped and no ALIKE-N checkpoint; pass --weights or --url")
@@ -163,7 +166,7 @@ def rotation_error_deg(cam_from_world, align_rot: np.ndarray, gt_r: np.ndarray) 
 # --------------------------------------------------------------------------------------------------------- main
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--root", type=Path, help="folder of scenes (default: $GLFEAT_DATA/posed/strecha)")
+    parser.add_argument("--root", type=Path, help="folder of scenes (default: DATA/posed/strecha)")
     parser.add_argument("--scenes", nargs="*", help="scene names (default: all)")
     parser.add_argument("--url", action="append", help="use these servers instead of starting one")
     parser.add_argument("--weights", help="weights of the local server (default: shipped, else ALIKE-N)")
@@ -174,10 +177,11 @@ def main(argv=None) -> int:
     parser.add_argument("--work", type=Path, help="keep the outputs here (default: a temporary folder)")
     parser.add_argument("--json", type=Path, help="write the results here")
     parser.add_argument("--no-localize", dest="localize", action="store_false")
+    add_path_flags(parser)
     args = parser.parse_args(argv)
     pycolmap.logging.minloglevel = pycolmap.logging.WARNING
 
-    root = args.root or data_root() / "posed" / "strecha"
+    root = args.root or args.data / "posed" / "strecha"
     scenes = find_scenes(root, args.scenes)
     work = args.work or Path(tempfile.mkdtemp(prefix="glfeat-bench-sfm-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -185,8 +189,10 @@ def main(argv=None) -> int:
     match_options = MatchOptions(ratio=args.ratio)
 
     with contextlib.ExitStack() as stack:
-        urls = args.url or [stack.enter_context(local_server(args.weights or default_weights(), args.threads,
-                                                             work / "server.log"))]  # fmt: skip
+        urls = args.url
+        if not urls:
+            weights = args.weights or default_weights(args.shared_weights)
+            urls = [stack.enter_context(local_server(weights, args.threads, work / "server.log"))]
         client = stack.enter_context(GLFeatClient(urls, timeout=300))
         info = client.info()
         header = {

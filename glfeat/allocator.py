@@ -1,11 +1,10 @@
 """Keep freed heap memory inside the process (glibc malloc), so that each inference reuses warm pages.
 
-Every CPU extraction allocates and frees tens of megabytes of feature maps (at 640x480: the 16- and 32-channel
-full-resolution maps alone are 10 and 20 MB). glibc serves blocks above its mmap threshold with fresh ``mmap`` pages
-and unmaps them at ``free``, so the next image faults every page in again and the kernel zeroes it: ~12,000 minor page
-faults per 640x480 image, a third of the extraction time (measured with ``bench/extract_speed.py``; the figures are in
-the README). Raising the mmap threshold to glibc's maximum and the trim threshold keeps that memory in the heap
-for the next image. The price is that the process keeps its peak heap (it stays reusable, for any size).
+Every CPU extraction allocates and frees tens of megabytes of feature maps (at 640x480 one 16-channel float32 map
+is 20 MB). glibc serves blocks above its mmap threshold with fresh ``mmap`` pages and unmaps them at ``free``, so the
+next image faults every page in again and the kernel zeroes it (``bench/allocator.py`` measures what that costs).
+Raising the mmap threshold to glibc's maximum and the trim threshold keeps that memory in the heap for the next
+image. The price is that the process keeps its peak heap (it stays reusable, for any size).
 
 Process-wide and opt-in: the service and the ``glfeat`` commands call :func:`retain_freed_memory` at start-up;
 a program that embeds the library calls it once itself (``GLFEAT_RETAIN_FREED_MEMORY=0`` turns the commands' call off).

@@ -1,32 +1,56 @@
-"""Where the real datasets live. Nothing is downloaded: point ``GLFEAT_DATA`` at a folder with the layout of
-``../shared/data`` (``photos/``, ``homography/`` in the HPatches layout, ``posed/strecha/``)."""
+"""Locations of the datasets and of third-party weights, always given by the caller.
+
+Nothing is downloaded and nothing is looked for: library functions take a *data root* (a folder with ``photos/``,
+``homography/`` in the HPatches layout and ``posed/strecha/``) or the path of a checkpoint as an argument. A
+*shared-weights folder* holds third-party checkpoints such as ``alike-n/alike-n.pth`` (a training start and a
+baseline, never shipped). The command-line entry points take both as flags whose default is an environment variable
+(:data:`DATA_ENV`, :data:`SHARED_WEIGHTS_ENV`); :func:`add_path_flag` and :func:`require_path` are their helpers.
+"""
 
 from __future__ import annotations
 
+import argparse
 import os
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
-ENV_VAR = "GLFEAT_DATA"
+#: The environment variable the command lines read as the default data root.
+DATA_ENV = "GLFEAT_DATA"
+#: The environment variable the command lines read as the default shared-weights folder.
+SHARED_WEIGHTS_ENV = "GLFEAT_SHARED_WEIGHTS"
 
 
-def _beside_checkout(name: str) -> Path:
-    """``shared/<name>`` beside the source checkout (editable install), else beside the working directory."""
-    candidates = [Path(__file__).resolve().parents[2] / "shared" / name, Path.cwd().resolve().parent / "shared" / name]
-    return next((c for c in candidates if c.is_dir()), candidates[0])
+def env_path(var: str, fallback: Path | None = None) -> Path | None:
+    """``$var`` as a path (``~`` expanded), else ``fallback``: the default of a command-line path flag."""
+    value = os.environ.get(var)
+    return Path(value).expanduser() if value else fallback
 
 
-def data_root() -> Path:
-    """``$GLFEAT_DATA`` if set, else ``shared/data`` beside the project checkout (or the working directory)."""
-    env = os.environ.get(ENV_VAR)
-    return Path(env).expanduser() if env else _beside_checkout("data")
+def add_path_flag(
+    parser: argparse.ArgumentParser, *flags: str, var: str, help: str, fallback: Path | None = None, **kwargs
+) -> None:
+    """A path flag of a command line whose default is ``$var``, else ``fallback``; its help names both."""
+    default = f"${var}" if fallback is None else f"${var}, else {fallback}"
+    kwargs.setdefault("metavar", "DIR")
+    parser.add_argument(
+        *flags, type=Path, default=env_path(var, fallback), help=f"{help} (default: {default})", **kwargs
+    )
 
 
-def weights_root() -> Path:
-    """``$GLFEAT_SHARED_WEIGHTS`` if set, else ``shared/weights`` beside the checkout (third-party checkpoints such
-    as ALIKE-N, used by tests and as a training start; never shipped)."""
-    env = os.environ.get("GLFEAT_SHARED_WEIGHTS")
-    return Path(env).expanduser() if env else _beside_checkout("weights")
+def require_path(path: str | Path | None, flag: str, var: str, what: str) -> Path:
+    """``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        ValueError: ``path`` is ``None`` (the message names ``what``, the flag and the variable).
+    """
+    if path is None:
+        raise ValueError(f"no {what}: pass {flag} or set ${var}")
+    return Path(path)
+
+
+def alike_n_checkpoint(shared_weights: str | Path) -> Path:
+    """The ALIKE-N checkpoint of a shared-weights folder: ``<shared_weights>/alike-n/alike-n.pth``."""
+    return Path(shared_weights) / "alike-n" / "alike-n.pth"
 
 
 def select_folders(

@@ -8,7 +8,8 @@ map is written once: conv+BN+ReLU, conv+BN+add+ReLU for the residual blocks, con
 BatchNorm is folded into the weights once per (weights, dtype) and the weights are kept in the compute dtype.
 The GEM (128 channels at 1/32 resolution, a few hundred tokens) runs in float32 through the module.
 
-float32 results equal the module path to float32 rounding (a test); bfloat16 is bfloat16 throughout the encoder.
+float32 results equal the module path to float32 rounding (``tests/test_fused.py``); bfloat16 is bfloat16 throughout
+the encoder.
 """
 
 from __future__ import annotations
@@ -79,7 +80,7 @@ class FusedLevels:
     @staticmethod
     def _max_pool(x: torch.Tensor, k: int) -> torch.Tensor:
         """``F.max_pool2d(x, k)`` for k a power of two dividing H and W, as element-wise maxima of strided views:
-        the same values, about twice as fast as ``max_pool2d`` on these channels-last maps."""
+        the same values, and cheaper than ``max_pool2d`` on these channels-last maps."""
         while k > 1:
             x = torch.maximum(x[:, :, 0::2], x[:, :, 1::2])
             x = torch.maximum(x[:, :, :, 0::2], x[:, :, :, 1::2])

@@ -1,4 +1,5 @@
-"""Shared fixtures: real images from the data root, the ALIKE-N checkpoint, seeded random models."""
+"""Shared fixtures: real images from the data root, the ALIKE-N checkpoint, seeded random models (the locations are
+those of :mod:`tests.data_paths`)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import pytest
 import torch
 
 import glfeat
-from glfeat.data import data_root, weights_root
+from tests.data_paths import alike_n_path, data_root
 
 
 def pytest_configure(config):
@@ -34,7 +35,7 @@ def data_dir() -> Path:
 
 @pytest.fixture(scope="session")
 def alike_path() -> Path:
-    path = weights_root() / "alike-n" / "alike-n.pth"
+    path = alike_n_path()
     if not path.is_file():
         pytest.skip(f"ALIKE-N checkpoint not found at {path} (set GLFEAT_SHARED_WEIGHTS)")
     return path

@@ -14,7 +14,7 @@ from glfeat import allocator
 GLIBC = sys.platform.startswith("linux") and allocator._glibc() is not None
 needs_glibc = pytest.mark.skipif(not GLIBC, reason="glibc malloc only")
 
-# 20 rounds of allocating, touching and freeing maps of 16, 8 and 16 MiB (640x480 full-resolution maps are 10-20 MB),
+# 20 rounds of allocating, touching and freeing maps of 16, 8 and 16 MiB (a 16-channel float32 map at 640x480 is 20 MB),
 # as one extraction does: freeing them leaves more free memory at the heap's top than glibc's (dynamic) trim
 # threshold, and glibc gives it back to the kernel
 FAULTS = textwrap.dedent(
@@ -44,8 +44,8 @@ def _faults(mode: str) -> int:
 @needs_glibc
 def test_retained_memory_is_reused_without_page_faults():
     default, retained = _faults("default"), _faults("retain")
-    assert default > 2000  # measured: ~30,000 (of 204,800 pages touched)
-    assert retained < 200  # measured: 0, the same pages reused warm
+    assert default > 2000  # of 204,800 pages touched, those glibc gave back fault in again
+    assert retained < 200  # the same pages reused warm
 
 
 @needs_glibc

@@ -2,6 +2,7 @@
 
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -12,7 +13,6 @@ import pytest
 import torch
 
 import glfeat
-from glfeat.data import data_root, weights_root
 from glfeat.evaluation import (
     METHODS,
     build_extractor,
@@ -36,13 +36,14 @@ from glfeat.evaluation import (
 )
 from glfeat.evaluation.pose import Camera
 from glfeat.features import Features
+from tests.data_paths import alike_n_path, data_root
 
 torch.set_num_threads(1)
 cv2.setNumThreads(1)
 
 HOMOGRAPHY = data_root() / "homography"
 STRECHA = data_root() / "posed" / "strecha"
-ALIKE_N = weights_root() / "alike-n" / "alike-n.pth"
+ALIKE_N = alike_n_path()
 PROJECT = Path(__file__).resolve().parents[1]
 
 
@@ -290,7 +291,7 @@ def test_multi_scale_methods_extract_at_their_presets_scales():
     image = cv2.GaussianBlur(np.random.default_rng(4).integers(0, 256, (160, 224, 3), np.uint8), (0, 0), 1.5)
     model = glfeat.GLFeat.from_pretrained(ALIKE_N, device="cpu")
     for name, preset in (("alike-n-ms5", "glfeat-ms5-n5000"),):
-        got = build_extractor(name, max_keypoints=400, device="cpu")(image)
+        got = build_extractor(name, max_keypoints=400, device="cpu", alike_weights=ALIKE_N)(image)
         want = model.extract(image, max_keypoints=400, scales=glfeat.preset(preset).scales).numpy()
         np.testing.assert_allclose(got.keypoints, want.keypoints, atol=1e-5)
         np.testing.assert_allclose(got.descriptors, want.descriptors, atol=1e-5)
@@ -300,7 +301,7 @@ def test_multi_scale_methods_extract_at_their_presets_scales():
 def test_hpatches_real_sequence_sift_and_alike_n():
     need(HOMOGRAPHY / "b_bikes", "HPatches-layout data")
     need(ALIKE_N, "ALIKE-N weights")
-    extractors = build_extractors(["sift", "alike-n"], max_keypoints=1000, device="cpu")
+    extractors = build_extractors(["sift", "alike-n"], max_keypoints=1000, device="cpu", alike_weights=ALIKE_N)
     res = evaluate_hpatches(HOMOGRAPHY, extractors, threshold=3, sequences=["b_bikes"])
     for name in ("sift", "alike-n"):
         o = res["methods"][name]["overall"]
@@ -325,9 +326,14 @@ def test_pose_real_scene_sift():
 
 
 # ---------------------------------------------------------------------------------------------- command line
-def run_cli(*args):
+def run_cli(*args, env=None):
     return subprocess.run(
-        [sys.executable, "-m", "glfeat.evaluation", *args], capture_output=True, text=True, cwd=PROJECT, timeout=300
+        [sys.executable, "-m", "glfeat.evaluation", *args],
+        capture_output=True,
+        text=True,
+        cwd=PROJECT,
+        timeout=300,
+        env=env,
     )
 
 
@@ -366,6 +372,17 @@ def test_cli_rejects_unknown_method_and_missing_root(tmp_path):
     assert proc.returncode == 2 and "not a folder" in proc.stderr
 
 
+def test_cli_names_the_flag_and_variable_of_a_missing_path(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k not in ("GLFEAT_DATA", "GLFEAT_SHARED_WEIGHTS")}
+    proc = run_cli("pose", "--methods", "sift", "--quiet", env=env)
+    assert proc.returncode == 2 and "--data" in proc.stderr and "$GLFEAT_DATA" in proc.stderr
+    make_sequence(tmp_path / "data" / "v_synth", seed=6)
+    proc = run_cli("hpatches", "--root", str(tmp_path / "data"), "--methods", "sift,alike-n", "--quiet", env=env)
+    assert proc.returncode == 2 and "--shared-weights" in proc.stderr and "$GLFEAT_SHARED_WEIGHTS" in proc.stderr
+    with pytest.raises(glfeat.WeightsNotFoundError, match="alike_weights"):
+        build_extractor("alike-n")
+
+
 def test_cli_glfeat_with_checkpoint_weights(tmp_path):
     need(ALIKE_N, "ALIKE-N weights")
     from glfeat import GLFeat
@@ -377,7 +394,8 @@ def test_cli_glfeat_with_checkpoint_weights(tmp_path):
     out = tmp_path / "res.json"
     proc = run_cli(
         "hpatches", "--root", str(tmp_path / "data"), "--methods", "glfeat,alike-n", "--weights", str(ckpt),
-        "--max-keypoints", "300", "--device", "cpu", "--threads", "1", "--json", str(out), "--quiet",
+        "--shared-weights", str(ALIKE_N.parents[1]), "--max-keypoints", "300", "--device", "cpu", "--threads", "1",
+        "--json", str(out), "--quiet",
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     res = json.loads(out.read_text())["methods"]

@@ -15,6 +15,7 @@ import torch.nn.functional as F
 
 from glfeat import GLFeat, GLFeatConfig
 from glfeat.training import config as tconfig
+from glfeat.training.__main__ import main as training_main
 from glfeat.training.config import TrainConfig, from_dict, load_config
 from glfeat.training.data import (
     Camera,
@@ -49,6 +50,8 @@ from glfeat.training.sampling import (
 )
 from glfeat.training.trainer import (
     Trainer,
+    build_architecture,
+    build_model,
     export_checkpoint,
     read_metrics,
     revalidate,
@@ -57,6 +60,7 @@ from glfeat.training.trainer import (
     train,
     triplet_loss,
 )
+from tests.data_paths import data_root
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -541,8 +545,6 @@ def test_resize_and_crop_keep_the_camera_consistent():
 
 @pytest.fixture(scope="module")
 def strecha() -> Path:
-    from glfeat.data import data_root
-
     root = data_root() / "posed" / "strecha"
     if not (root / "fountain-P11" / "images").is_dir():
         pytest.skip(f"posed scenes not found under {root}")
@@ -663,3 +665,30 @@ def test_revalidate_and_export_with_a_score_temperature(photo_root: Path, tmp_pa
     Trainer(cfg.replace(validation={**cfg.to_dict()["validation"], "score_temperature": 4.0}), run, photo_root).run(
         progress=False
     )
+
+
+def test_paths_are_given_not_looked_for(photo_root: Path, tmp_path: Path):
+    """Without a data root (argument or ``data.root``) or the ALIKE-N checkpoint of an ``alike-n`` start, the
+    errors name the command-line flag and the environment variable."""
+    cfg = tiny_config()
+    with pytest.raises(ValueError, match=r"--data DIR or \$GLFEAT_DATA"):
+        Trainer(cfg, tmp_path / "run")
+    assert Trainer(cfg.replace(data={**cfg.to_dict()["data"], "root": str(photo_root)}), tmp_path / "r").root == (
+        photo_root
+    )
+    alike = cfg.replace(model={**cfg.to_dict()["model"], "start": "alike-n"})
+    with pytest.raises(ValueError, match=r"--shared-weights DIR or \$GLFEAT_SHARED_WEIGHTS"):
+        build_model(alike)
+    with pytest.raises(ValueError, match="do not exist"):
+        build_model(alike, tmp_path / "missing.pth")
+    assert build_architecture(alike).config.gem  # exporting a state needs only the architecture
+
+
+def test_training_command_line_takes_the_data_root_flag(photo_root: Path, tmp_path: Path):
+    cfg_path = tmp_path / "tiny.json"
+    cfg_path.write_text(json.dumps(tiny_config(schedule={"steps": 1}, validation={"every": 1}).to_dict()))
+    run = tmp_path / "run"
+    argv = ["--config", str(cfg_path), "--run-dir", str(run), "--no-progress"]
+    assert training_main([*argv, "--data", str(photo_root)]) == 0
+    assert read_metrics(run)[-1]["step"] == 1
+    assert training_main([*argv, "--data", str(tmp_path / "nowhere")]) == 2

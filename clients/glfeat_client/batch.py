@@ -4,6 +4,9 @@ The loop keeps ``concurrency`` requests in flight and hands each finished result
 caller's thread (h5py is not written from several threads). With an h5 output, names already in the file are
 skipped before anything is sent, every image is flushed to disk as soon as it is written, and an interruption
 (Ctrl-C, SIGTERM, a crash between images) loses only the requests that were still in flight.
+
+:func:`run_threaded` (worker threads) and :func:`run_async` (tasks) only wait for requests; what is sent next is
+decided by a ``_Window`` and what becomes of each result by a ``_Run``, the same for both.
 """
 
 from __future__ import annotations
@@ -11,10 +14,11 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Awaitable, Callable, Iterable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, TypeVar
 
 from glfeat_contract import wire
 
@@ -27,6 +31,8 @@ log = logging.getLogger("glfeat_client")
 #: Statuses that condemn one image, not the run: the rest goes on with ``on_error="skip"``.
 PER_IMAGE_STATUSES = frozenset({400, 413, 415, 422})
 ON_ERROR = ("skip", "raise")
+
+J = TypeVar("J")
 
 
 @dataclass
@@ -100,10 +106,17 @@ def _per_image(exc: BaseException) -> str | None:
     return None
 
 
-class _Sink:
-    """The single writer: an h5 file or a dict, the progress bar and the report."""
+def _check_concurrency(concurrency: int) -> None:
+    if concurrency < 1:
+        raise ValueError(f"concurrency must be >= 1, got {concurrency}")
 
-    def __init__(self, jobs, out, options: ExtractOptions, progress: bool, on_error: str, overwrite: bool, on_result):
+
+class _Run:
+    """One :meth:`GLFeatClient.extract_many` run without its I/O loop: the images left to do (:attr:`todo`), the
+    single writer (an h5 file or a dict), the progress bar and the report."""
+
+    def __init__(self, jobs, out, options: ExtractOptions, concurrency, progress, on_error, overwrite, on_result):
+        _check_concurrency(concurrency)
         if on_error not in ON_ERROR:
             raise ValueError(f"on_error must be one of {ON_ERROR}, got {on_error!r}")
         from tqdm.auto import tqdm
@@ -123,21 +136,25 @@ class _Sink:
             total=len(jobs), initial=len(self.report.skipped), unit="img", disable=not progress, dynamic_ncols=True
         )
 
-    def put(self, name: str, result: wire.ExtractResult | None, exc: BaseException | None) -> None:
+    def put(self, job: tuple[str, ImageSource], finished: Future | asyncio.Future) -> None:
+        """Store the features of a finished request, or record why it failed (raised when that stops the run)."""
+        name = job[0]
+        exc = finished.exception()
         if exc is not None:
             reason = _per_image(exc)
             if reason is None or self.on_error == "raise":
                 raise exc
             log.warning("skipped %s: %s", name, reason)
             self.report.failed[name] = reason
-        elif self.writer is not None:
-            self.writer.write(name, result)
-            self.report.written.append(name)
         else:
-            self.results[name] = result
+            result = finished.result()
+            if self.writer is not None:
+                self.writer.write(name, result)
+            else:
+                self.results[name] = result
             self.report.written.append(name)
-        if exc is None and self.on_result is not None:
-            self.on_result(name, result)
+            if self.on_result is not None:
+                self.on_result(name, result)
         self.bar.update(1)
 
     def close(self) -> None:
@@ -155,6 +172,69 @@ class _Sink:
         return self.report
 
 
+class _Window:
+    """At most ``size`` of ``jobs`` in flight, without I/O: ``start(job)`` sends one and returns its future (a
+    ``concurrent.futures.Future`` or an asyncio task).
+
+    The loop that drives it calls :meth:`fill`, waits until some of :attr:`pending` are done and hands those to
+    :meth:`collect`, until nothing is pending; at the end, also after an error, :meth:`cancel` stops the rest.
+    Jobs are drawn from ``jobs`` in the loop's thread, one as each slot frees up.
+    """
+
+    def __init__(self, jobs: Iterable[J], size: int, start: Callable[[J], Any]):
+        self.pending: dict[Any, tuple[int, J]] = {}  # future -> (index, job)
+        self._jobs = enumerate(jobs)
+        self._size, self._start = size, start
+
+    def fill(self) -> None:
+        """Start jobs until ``size`` are in flight or none is left."""
+        while len(self.pending) < self._size:
+            job = next(self._jobs, None)
+            if job is None:
+                return
+            self.pending[self._start(job[1])] = job
+
+    def collect(self, done: Iterable, handle: Callable[[J, Any], None]) -> None:
+        """``handle(job, future)`` for each of ``done`` in the order the jobs came, starting the next after each."""
+        for future in sorted(done, key=lambda f: self.pending[f][0]):
+            handle(self.pending.pop(future)[1], future)
+            self.fill()
+
+    def cancel(self) -> list:
+        """Cancel the futures still pending; returns them."""
+        for future in self.pending:
+            future.cancel()
+        return list(self.pending)
+
+
+def in_threads(
+    jobs: Iterable[J],
+    concurrency: int,
+    work: Callable[[J], Any],
+    handle: Callable[[J, Future], None],
+    *,
+    name: str = "glfeat",
+) -> None:
+    """``work(job)`` for each job in up to ``concurrency`` threads, and ``handle(job, future)`` in this thread as
+    each finishes (in job order among those finishing together).
+
+    Jobs are drawn from ``jobs`` in this thread as threads free up, so a generator may read what each needs (from
+    an h5 file, say) lazily. An exception of ``handle`` ends the run: jobs not started are dropped, those queued
+    cancelled, those running left to finish in the background.
+    """
+    _check_concurrency(concurrency)
+    pool = ThreadPoolExecutor(max_workers=concurrency, thread_name_prefix=name)  # threads start as jobs come
+    window = _Window(jobs, concurrency, lambda job: pool.submit(work, job))
+    try:
+        window.fill()
+        while window.pending:
+            done, _ = wait(window.pending, return_when=FIRST_COMPLETED)
+            window.collect(done, handle)
+    finally:
+        window.cancel()
+        pool.shutdown(wait=False, cancel_futures=True)
+
+
 def run_threaded(
     extract: Callable[[ImageSource], wire.ExtractResult],
     jobs: list[tuple[str, ImageSource]],
@@ -167,40 +247,16 @@ def run_threaded(
     on_result=None,
 ):
     """The blocking loop: ``concurrency`` worker threads send, this thread writes."""
-    if concurrency < 1:
-        raise ValueError(f"concurrency must be >= 1, got {concurrency}")
-    sink = _Sink(jobs, out, options, progress, on_error, overwrite, on_result)
-    pool = ThreadPoolExecutor(max_workers=min(concurrency, max(1, len(sink.todo))), thread_name_prefix="glfeat")
-    pending: dict[Future, str] = {}
-    todo = iter(sink.todo)
+    run = _Run(jobs, out, options, concurrency, progress, on_error, overwrite, on_result)
     try:
-
-        def submit() -> bool:
-            job = next(todo, None)
-            if job is None:
-                return False
-            pending[pool.submit(extract, job[1])] = job[0]
-            return True
-
-        while len(pending) < concurrency and submit():
-            pass
-        while pending:
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in sorted(done, key=lambda f: pending[f]):
-                name = pending.pop(fut)
-                exc = fut.exception()
-                sink.put(name, None if exc else fut.result(), exc)
-                submit()
+        in_threads(run.todo, concurrency, lambda job: extract(job[1]), run.put)
     finally:
-        for fut in pending:
-            fut.cancel()
-        pool.shutdown(wait=False, cancel_futures=True)
-        sink.close()
-    return sink.value()
+        run.close()
+    return run.value()
 
 
 async def run_async(
-    extract,
+    extract: Callable[[ImageSource], Awaitable[wire.ExtractResult]],
     jobs: list[tuple[str, ImageSource]],
     out,
     options: ExtractOptions,
@@ -211,33 +267,16 @@ async def run_async(
     on_result=None,
 ):
     """The asyncio loop: ``concurrency`` tasks in flight, results written from the loop's thread."""
-    if concurrency < 1:
-        raise ValueError(f"concurrency must be >= 1, got {concurrency}")
-    sink = await asyncio.to_thread(_Sink, jobs, out, options, progress, on_error, overwrite, on_result)
-    pending: dict[asyncio.Task, str] = {}
-    todo = iter(sink.todo)
-
-    def submit() -> bool:
-        job = next(todo, None)
-        if job is None:
-            return False
-        pending[asyncio.ensure_future(extract(job[1]))] = job[0]
-        return True
-
+    run = await asyncio.to_thread(_Run, jobs, out, options, concurrency, progress, on_error, overwrite, on_result)
+    window = _Window(run.todo, concurrency, lambda job: asyncio.ensure_future(extract(job[1])))
     try:
-        while len(pending) < concurrency and submit():
-            pass
-        while pending:
-            done, _ = await asyncio.wait(pending, return_when=asyncio.FIRST_COMPLETED)
-            for task in sorted(done, key=lambda t: pending[t]):
-                name = pending.pop(task)
-                exc = task.exception()
-                sink.put(name, None if exc else task.result(), exc)
-                submit()
+        window.fill()
+        while window.pending:
+            done, _ = await asyncio.wait(window.pending, return_when=asyncio.FIRST_COMPLETED)
+            window.collect(done, run.put)
     finally:
-        for task in pending:
-            task.cancel()
-        if pending:
-            await asyncio.gather(*pending, return_exceptions=True)
-        sink.close()
-    return sink.value()
+        cancelled = window.cancel()
+        if cancelled:
+            await asyncio.gather(*cancelled, return_exceptions=True)
+        run.close()
+    return run.value()

@@ -12,6 +12,13 @@ Example::
     f = client.extract("photo.jpg", max_keypoints=2048)          # Features: keypoints (N, 2), descriptors (N, D)
     m = client.match(f, client.extract("other.jpg"), ratio=0.9)  # MatchResult: matches (M, 2)
     client.extract_many("images/", "features.h5", resize=1024)   # hloc features.h5, resumable
+
+How one call goes, the same in both clients: the public method builds a :class:`_Call` (the request, and how its
+answer becomes the result: decoding, keypoints mapped back to the original image), and the client's ``_send`` carries
+it out by following an :class:`_Exchange`. The exchange does no I/O: it picks the server, tells ``_send`` to sleep or
+to send a request, and decides from each answer whether it is the result, worth another attempt after a backoff, or
+the error to raise. ``_send`` only does what it is told, with ``httpx.Client`` and ``time.sleep`` in
+:class:`GLFeatClient` and with ``httpx.AsyncClient`` and ``asyncio.sleep`` in :class:`AsyncGLFeatClient`.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ import httpx
 
 from glfeat_contract import wire
 
+from .batch import resolve_images, run_async, run_threaded
 from .errors import (
     RETRY_STATUSES,
     GLFeatError,
@@ -171,7 +179,7 @@ class ServerPool:
 # ------------------------------------------------------------------------------------------------------ calls
 @dataclass
 class _Call:
-    """One request, whatever the server: sent again unchanged on a retry."""
+    """One request, whatever the server (sent again unchanged on a retry), and ``parse``: its 2xx answer -> result."""
 
     method: str
     path: str
@@ -231,11 +239,26 @@ def _json(response: httpx.Response) -> Any:
         raise ResponseError(f"{response.request.url}: expected JSON, got {response.text[:200]!r}") from None
 
 
+def _safe_json(response: httpx.Response) -> dict:
+    try:
+        body = response.json()
+    except ValueError:
+        return {}
+    return body if isinstance(body, dict) else {}
+
+
 def _options(options: ExtractOptions | None, kwargs: dict[str, Any]) -> ExtractOptions:
     extract_kw, match_kw = split_options(kwargs)
     if match_kw:
         raise TypeError(f"{sorted(match_kw)} are match options, not extraction options")
     return (options or ExtractOptions()).replace(**extract_kw) if extract_kw else (options or ExtractOptions())
+
+
+def _match_options(
+    options: MatchOptions | None, extract_options: ExtractOptions | None, kwargs: dict[str, Any]
+) -> tuple[ExtractOptions, MatchOptions]:
+    extract_kw, match_kw = split_options(kwargs)
+    return (extract_options or ExtractOptions()).replace(**extract_kw), (options or MatchOptions()).replace(**match_kw)
 
 
 def _prepare(image: ImageSource, options: ExtractOptions) -> Upload:
@@ -253,42 +276,50 @@ def _finish(features: Features, upload: Upload) -> Features:
     return features
 
 
-def _extract_call(upload: Upload, options: ExtractOptions) -> _Call:
+# The call builders below that take images read them (and downscale them with ``downscale_upload``): the async
+# client runs them in a thread.
+def _extract_call(image: ImageSource, options: ExtractOptions) -> _Call:
+    """``POST /extract`` of one image; the result's keypoints are in pixels of the original image."""
+    upload = _prepare(image, options)
+    decode = _parse_with(wire.decode_extract)
     # a client-downscaled image has exactly ``resize`` as its long edge: the server's resize is then a no-op, and a
     # smaller image is still enlarged by the server as it would be without downscale_upload
     return _Call(
         "POST",
         "/extract",
-        _parse_with(wire.decode_extract),
+        lambda response: _finish(decode(response), upload),
         params=options.query(),
         content=upload.data,
         headers={"content-type": upload.content_type, "accept": wire.MSGPACK},
     )
 
 
-def _batch_call(uploads: list[Upload], options: ExtractOptions) -> _Call:
+def _batch_call(images: Sequence[ImageSource], options: ExtractOptions) -> _Call:
+    """``POST /extract/batch`` of several images; the results in their order, as :func:`_extract_call`'s."""
+    uploads = [_prepare(im, options) for im in images]
+    decode = _parse_with(wire.decode_batch)
     return _Call(
         "POST",
         "/extract/batch",
-        _parse_with(wire.decode_batch),
+        lambda response: [_finish(f, u) for f, u in zip(decode(response), uploads, strict=True)],
         params=options.query(),
         content=wire.encode_images([u.data for u in uploads]),
         headers={"content-type": wire.MSGPACK, "accept": wire.MSGPACK},
     )
 
 
-def _match_features_call(f0: Features, f1: Features, options: MatchOptions) -> _Call:
-    return _Call(
-        "POST",
-        "/match",
-        _parse_with(wire.decode_match),
-        params=options.query(),
-        content=wire.encode_match_request(f0, f1),
-        headers={"content-type": wire.MSGPACK, "accept": wire.MSGPACK},
-    )
+def _is_features(x) -> bool:
+    return isinstance(x, wire.ExtractResult)
 
 
-def _match_images_call(u0: Upload, u1: Upload, eopts: ExtractOptions, mopts: MatchOptions) -> _Call:
+def _match_by_images(a, b, eopts: ExtractOptions) -> bool:
+    """Whether ``match(a, b)`` is one multipart request of two images; else each image is extracted first (as a
+    client-downscaled one must be, to map its keypoints back) and the two feature sets are sent."""
+    return not _is_features(a) and not _is_features(b) and not eopts.downscale_upload
+
+
+def _match_images_call(a: ImageSource, b: ImageSource, eopts: ExtractOptions, mopts: MatchOptions) -> _Call:
+    u0, u1 = to_upload(a), to_upload(b)
     return _Call(
         "POST",
         "/match",
@@ -300,23 +331,166 @@ def _match_images_call(u0: Upload, u1: Upload, eopts: ExtractOptions, mopts: Mat
     )
 
 
-def _is_features(x) -> bool:
-    return isinstance(x, wire.ExtractResult)
+def _match_features_call(f0: Features, f1: Features, mopts: MatchOptions) -> _Call:
+    return _Call(
+        "POST",
+        "/match",
+        _parse_with(wire.decode_match),
+        params=mopts.query(),
+        content=wire.encode_match_request(f0, f1),
+        headers={"content-type": wire.MSGPACK, "accept": wire.MSGPACK},
+    )
 
 
-class _Base:
-    """What the blocking and the async client share: servers, retry decisions, request construction."""
+def _info_call(retry: bool = True) -> _Call:
+    return _Call("GET", "/info", _json, retry=retry)
+
+
+def _readiness(answer: httpx.Response | httpx.TransportError) -> str:
+    """A server's state from its ``GET /readyz`` answer: ``"ready"``, its not-ready state, or ``"unreachable"``."""
+    if isinstance(answer, httpx.TransportError):
+        return "unreachable"
+    if answer.status_code == 200:
+        return "ready"
+    return str(_safe_json(answer).get("status", answer.status_code))
+
+
+#: ``GET /readyz``: sent once to each server by ``health``, without an exchange (no retries, no pool bookkeeping).
+_READYZ = _Call("GET", "/readyz", _readiness, retry=False)
+
+
+def _all_ready(states: dict[str, str], end: float, timeout_s: float) -> bool:
+    """Whether every server is ready; TransportError (listing each state) once ``time.monotonic()`` passed ``end``."""
+    if all(v == "ready" for v in states.values()):
+        return True
+    if time.monotonic() >= end:
+        raise TransportError(f"servers not ready after {timeout_s:g} s: {states}")
+    return False
+
+
+def _concurrency_from(infos: list[dict | None]) -> int:
+    """Requests in flight that keep every server's batcher full, from each server's ``GET /info`` (None: unknown)."""
+    total = 0
+    for info in infos:
+        batching = (info or {}).get("batching") or {}
+        size, queue = batching.get("max_batch_size"), batching.get("max_queue")
+        if isinstance(size, int) and size > 0:
+            # two batches per server: one running, one gathering, so the batcher never waits on the network
+            n = 2 * size
+            total += min(n, queue - 1) if isinstance(queue, int) and queue > 1 else n
+        else:
+            total += DEFAULT_CONCURRENCY
+    return max(1, total)
+
+
+# --------------------------------------------------------------------------------------------------- exchange
+@dataclass(frozen=True)
+class _Sleep:
+    """Wait this long, then ask the exchange for its next step."""
+
+    seconds: float
+
+
+@dataclass(frozen=True)
+class _Send:
+    """Send this request (keyword arguments of ``httpx.Client.request``) and hand its answer to the exchange."""
+
+    request: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class _Done:
+    """The call's result: the exchange is over."""
+
+    result: Any
+
+
+class _Exchange:
+    """One call from its first attempt to its result, without I/O: it decides, the client's ``_send`` acts.
+
+    ``_send`` asks :meth:`next_step` what to do: ``_Sleep`` (sleep, then ask again), ``_Send`` (send the request
+    and hand :meth:`receive` the response, or the ``httpx.TransportError`` when none came; :meth:`abandon` when the
+    sending itself is interrupted or cancelled) or ``_Done`` (return the result). :meth:`receive` raises the call's
+    error once it is final: not retryable, or the attempts are spent (``attempts`` then says how many were made).
+
+    Each attempt goes to ``server_url`` when given, else to the server :meth:`ServerPool.choose` picks, after the
+    wait it asks for; each answer updates that server's standing in the pool (in flight, down, ``Retry-After``).
+    """
+
+    def __init__(self, client: _Client, call: _Call, server_url: str | None = None):
+        self.client, self.call, self.server_url = client, call, server_url
+        self.attempt = 0  # attempts begun
+        self.server: _Server | None = None  # the server of the attempt under way, once chosen
+        self.in_flight = False  # its request was handed out and is not answered yet
+        self.decided: _Sleep | _Done | None = None  # what the last answer calls for
+
+    def next_step(self) -> _Sleep | _Send | _Done:
+        if self.in_flight:
+            raise RuntimeError("the request in flight has no answer yet: receive() or abandon() it first")
+        step, self.decided = self.decided, None
+        if step is not None:
+            return step
+        pool = self.client.pool
+        if self.server is None:  # a new attempt: where to, and after how long
+            self.attempt += 1
+            if self.server_url is None:
+                self.server, wait = pool.choose()
+            else:
+                self.server, wait = pool.get(self.server_url), 0.0
+            if wait > 0:
+                return _Sleep(wait)
+        pool.begin(self.server)
+        self.in_flight = True
+        return _Send(self.client._request(self.call, self.server))
+
+    def receive(self, answer: httpx.Response | httpx.TransportError) -> None:
+        """The answer to the request in flight: the result, another attempt after a backoff, or the error (raised)."""
+        call, pool, policy, server = self.call, self.client.pool, self.client.retry, self.server
+        self.server, self.in_flight = None, False
+        if isinstance(answer, httpx.TransportError):
+            pool.end(server, down=True)
+            error: GLFeatError = TransportError(
+                f"{call.method} {server.url}{call.path}: {type(answer).__name__}: {answer}"
+            )
+            retryable = policy.retry_connection_errors and call.retry
+        elif answer.is_success:
+            pool.end(server, ok=True)
+            self.decided = _Done(call.parse(answer))
+            return
+        else:
+            error = _error(answer)
+            retryable = call.retry and answer.status_code in policy.statuses
+            wait = None if error.retry_after is None else min(error.retry_after, policy.max_retry_after_s)
+            pool.end(server, ok=False, retry_after=wait if retryable else None)
+        backoff = self.client._backoff(self.attempt) if retryable else None
+        if backoff is None:
+            error.attempts = self.attempt
+            raise error
+        self.decided = _Sleep(backoff)
+
+    def abandon(self) -> None:
+        """The request in flight will get no answer: the caller was interrupted or cancelled while sending it."""
+        self.client.pool.end(self.server, ok=False)
+        self.server, self.in_flight = None, False
+
+
+# ---------------------------------------------------------------------------------------------------- clients
+class _Client:
+    """What the blocking and the async client share: their servers, retry policy and request defaults, and the
+    requests of each call. A subclass names its ``_transport`` and carries out calls with it (``_send``)."""
+
+    _transport: type[httpx.Client] | type[httpx.AsyncClient]
 
     def __init__(
         self,
-        urls: Sequence[str],
-        *,
+        *urls: str | Sequence[str],
         timeout: float | httpx.Timeout = DEFAULT_TIMEOUT_S,
         retry: RetryPolicy | None = None,
         headers: Mapping[str, str] | None = None,
+        max_connections: int = 128,
         seed: int | None = None,
     ):
-        self.pool = ServerPool(urls)
+        self.pool = ServerPool(_flatten(urls))
         self.retry = retry or RetryPolicy()
         self.timeout = (
             timeout if isinstance(timeout, httpx.Timeout) else httpx.Timeout(timeout, connect=min(10.0, timeout))
@@ -324,6 +498,8 @@ class _Base:
         self.headers = dict(headers or {})
         self._rng = random.Random(seed)
         self._rng_lock = threading.Lock()
+        limits = httpx.Limits(max_connections=max_connections, max_keepalive_connections=max_connections)
+        self._http = self._transport(limits=limits, trust_env=False)
 
     @property
     def urls(self) -> list[str]:
@@ -332,29 +508,8 @@ class _Base:
     def __repr__(self) -> str:
         return f"{type(self).__name__}({', '.join(map(repr, self.urls))})"
 
-    def _outcome(self, call: _Call, server: _Server, attempt: int, response=None, exc=None):
-        """``(result, error, wait)``: the parsed result, or the error and whether to retry after ``wait`` s."""
-        if exc is not None:
-            self.pool.end(server, down=True)
-            err = TransportError(f"{call.method} {server.url}{call.path}: {type(exc).__name__}: {exc}")
-            retry = self.retry.retry_connection_errors and call.retry
-            return None, err, self._wait(attempt) if retry else None
-        if response.is_success:
-            self.pool.end(server, ok=True)
-            return call.parse(response), None, None
-        err = _error(response)
-        retryable = call.retry and response.status_code in self.retry.statuses
-        ra = None if err.retry_after is None else min(err.retry_after, self.retry.max_retry_after_s)
-        self.pool.end(server, ok=False, retry_after=ra if retryable else None)
-        return None, err, self._wait(attempt) if retryable else None
-
-    def _wait(self, attempt: int) -> float | None:
-        if attempt >= self.retry.attempts:
-            return None
-        with self._rng_lock:
-            return self.retry.backoff(attempt, self._rng)
-
-    def _request_kwargs(self, call: _Call, server: _Server) -> dict[str, Any]:
+    def _request(self, call: _Call, server: _Server) -> dict[str, Any]:
+        """The keyword arguments of ``httpx.Client.request`` (and ``AsyncClient.request``) that send ``call``."""
         return {
             "method": call.method,
             "url": server.url + call.path,
@@ -365,23 +520,15 @@ class _Base:
             "timeout": self.timeout,
         }
 
-    @staticmethod
-    def _concurrency_from(infos: list[dict | None]) -> int:
-        total = 0
-        for info in infos:
-            batching = (info or {}).get("batching") or {}
-            size, queue = batching.get("max_batch_size"), batching.get("max_queue")
-            if isinstance(size, int) and size > 0:
-                # two batches per server: one running, one gathering, so the batcher never waits on the network
-                n = 2 * size
-                total += min(n, queue - 1) if isinstance(queue, int) and queue > 1 else n
-            else:
-                total += DEFAULT_CONCURRENCY
-        return max(1, total)
+    def _backoff(self, attempt: int) -> float | None:
+        """The wait after failed attempt ``attempt`` before the next, or None when it was the last one allowed."""
+        if attempt >= self.retry.attempts:
+            return None
+        with self._rng_lock:
+            return self.retry.backoff(attempt, self._rng)
 
 
-# ------------------------------------------------------------------------------------------------ blocking client
-class GLFeatClient(_Base):
+class GLFeatClient(_Client):
     """A blocking client; thread-safe (one connection pool shared by all threads). Use it as a context manager or
     call :meth:`close`.
 
@@ -394,18 +541,7 @@ class GLFeatClient(_Base):
         seed: seed of the backoff jitter (reproducible waits).
     """
 
-    def __init__(
-        self,
-        *urls: str | Sequence[str],
-        timeout: float | httpx.Timeout = DEFAULT_TIMEOUT_S,
-        retry: RetryPolicy | None = None,
-        headers: Mapping[str, str] | None = None,
-        max_connections: int = 128,
-        seed: int | None = None,
-    ):
-        super().__init__(_flatten(urls), timeout=timeout, retry=retry, headers=headers, seed=seed)
-        limits = httpx.Limits(max_connections=max_connections, max_keepalive_connections=max_connections)
-        self._http = httpx.Client(limits=limits, trust_env=False)
+    _transport = httpx.Client
 
     def close(self) -> None:
         self._http.close()
@@ -416,32 +552,30 @@ class GLFeatClient(_Base):
     def __exit__(self, *exc) -> None:
         self.close()
 
+    # ------------------------------------------------------------------------------------------- transport
     def _send(self, call: _Call, server_url: str | None = None):
-        attempt = 0
+        """``call``'s result: its :class:`_Exchange` says when to sleep and what to send, this does it."""
+        exchange = _Exchange(self, call, server_url)
         while True:
-            attempt += 1
-            if server_url is None:
-                server, wait = self.pool.choose()
-                if wait > 0:
-                    time.sleep(wait)
-            else:
-                server = self.pool.get(server_url)
-            self.pool.begin(server)
+            step = exchange.next_step()
+            if isinstance(step, _Done):
+                return step.result
+            if isinstance(step, _Sleep):
+                time.sleep(step.seconds)
+                continue
             try:
-                response = self._http.request(**self._request_kwargs(call, server))
-            except httpx.TransportError as exc:
-                result, err, backoff = self._outcome(call, server, attempt, exc=exc)
-            except BaseException:
-                self.pool.end(server, ok=False)
+                answer = self._answer(step.request)
+            except BaseException:  # interrupted (e.g. Ctrl-C) while waiting for the answer
+                exchange.abandon()
                 raise
-            else:
-                result, err, backoff = self._outcome(call, server, attempt, response=response)
-            if err is None:
-                return result
-            if backoff is None:
-                err.attempts = attempt
-                raise err
-            time.sleep(backoff)
+            exchange.receive(answer)
+
+    def _answer(self, request: dict[str, Any]) -> httpx.Response | httpx.TransportError:
+        """The response to a request, or the transport's error when none came (refused, reset, timed out)."""
+        try:
+            return self._http.request(**request)
+        except httpx.TransportError as exc:
+            return exc
 
     # -------------------------------------------------------------------------------------------- endpoints
     def extract(self, image: ImageSource, options: ExtractOptions | None = None, **kwargs) -> Features:
@@ -450,17 +584,12 @@ class GLFeatClient(_Base):
         Options are an :class:`ExtractOptions` and/or its fields as keywords (``max_keypoints=2048``). Keypoints
         are (x, y) in pixels of the original image as displayed (EXIF orientation applied).
         """
-        opts = _options(options, kwargs)
-        upload = _prepare(image, opts)
-        return _finish(self._send(_extract_call(upload, opts)), upload)
+        return self._send(_extract_call(image, _options(options, kwargs)))
 
     def extract_batch(self, images: Sequence[ImageSource], options: ExtractOptions | None = None, **kwargs):
         """Several images in one ``/extract/batch`` request (at most the server's ``max_batch_images``); results
         in order. One bad image fails the request: prefer :meth:`extract_many` for folders."""
-        opts = _options(options, kwargs)
-        uploads = [_prepare(im, opts) for im in images]
-        results = self._send(_batch_call(uploads, opts))
-        return [_finish(r, u) for r, u in zip(results, uploads, strict=True)]
+        return self._send(_batch_call(images, _options(options, kwargs)))
 
     def extract_many(
         self,
@@ -497,13 +626,11 @@ class GLFeatClient(_Base):
         Returns:
             ``dict[name, Features]`` when ``out`` is None, else an :class:`glfeat_client.batch.ExtractReport`.
         """
-        from . import batch
-
         opts = _options(options, kwargs)
-        jobs = batch.resolve_images(images, root)
+        jobs = resolve_images(images, root)
         if concurrency is None:
             concurrency = self.default_concurrency()
-        return batch.run_threaded(
+        return run_threaded(
             lambda src: self.extract(src, opts), jobs, out, opts, concurrency, progress, on_error, overwrite, on_result
         )
 
@@ -519,30 +646,20 @@ class GLFeatClient(_Base):
             :class:`glfeat_contract.wire.MatchResult`: matches (M, 2) index pairs, match_scores (M,), and with
             ``geometry`` the model matrix and inlier mask.
         """
-        extract_kw, match_kw = split_options(kwargs)
-        eopts = (extract_options or ExtractOptions()).replace(**extract_kw)
-        mopts = (options or MatchOptions()).replace(**match_kw)
-        if not _is_features(a) and not _is_features(b) and not eopts.downscale_upload:
-            return self._send(_match_images_call(to_upload(a), to_upload(b), eopts, mopts))
-        f0 = a if _is_features(a) else self.extract(a, eopts)
-        f1 = b if _is_features(b) else self.extract(b, eopts)
+        eopts, mopts = _match_options(options, extract_options, kwargs)
+        if _match_by_images(a, b, eopts):
+            return self._send(_match_images_call(a, b, eopts, mopts))
+        f0, f1 = (x if _is_features(x) else self.extract(x, eopts) for x in (a, b))
         return self._send(_match_features_call(f0, f1, mopts))
 
     def info(self, url: str | None = None) -> dict:
         """``GET /info`` of ``url`` (one of this client's servers) or of any server."""
-        return self._send(_Call("GET", "/info", _json), url)
+        return self._send(_info_call(), url)
 
     def health(self) -> dict[str, str]:
         """Each server's state without retries: ``"ready"``, its not-ready state (e.g. ``"warming up"``), or
         ``"unreachable"``."""
-        out = {}
-        for s in self.pool.servers:
-            try:
-                r = self._http.get(s.url + "/readyz", timeout=self.timeout, headers=self.headers)
-                out[s.url] = "ready" if r.status_code == 200 else str(_safe_json(r).get("status", r.status_code))
-            except httpx.TransportError:
-                out[s.url] = "unreachable"
-        return out
+        return {s.url: _readiness(self._answer(self._request(_READYZ, s))) for s in self.pool.servers}
 
     def wait_ready(self, timeout_s: float = 120.0, every_s: float = 0.2) -> None:
         """Block until every server is ready.
@@ -551,42 +668,25 @@ class GLFeatClient(_Base):
             TransportError: not all ready within ``timeout_s`` (the message lists each state).
         """
         end = time.monotonic() + timeout_s
-        while True:
-            states = self.health()
-            if all(v == "ready" for v in states.values()):
-                return
-            if time.monotonic() >= end:
-                raise TransportError(f"servers not ready after {timeout_s:g} s: {states}")
+        while not _all_ready(self.health(), end, timeout_s):
             time.sleep(every_s)
 
     def default_concurrency(self) -> int:
         """Requests in flight that keep every server's batcher full (from each ``GET /info``)."""
         infos = []
-        for s in self.pool.servers:
+        for url in self.urls:
             try:
-                infos.append(self._send(_Call("GET", "/info", _json, retry=False), s.url))
+                infos.append(self._send(_info_call(retry=False), url))
             except GLFeatError:
                 infos.append(None)
-        return self._concurrency_from(infos)
+        return _concurrency_from(infos)
 
 
-# ----------------------------------------------------------------------------------------------------- async client
-class AsyncGLFeatClient(_Base):
+class AsyncGLFeatClient(_Client):
     """The asyncio twin of :class:`GLFeatClient` (same arguments, same methods, awaited). Use ``async with`` or
     ``await client.aclose()``."""
 
-    def __init__(
-        self,
-        *urls: str | Sequence[str],
-        timeout: float | httpx.Timeout = DEFAULT_TIMEOUT_S,
-        retry: RetryPolicy | None = None,
-        headers: Mapping[str, str] | None = None,
-        max_connections: int = 128,
-        seed: int | None = None,
-    ):
-        super().__init__(_flatten(urls), timeout=timeout, retry=retry, headers=headers, seed=seed)
-        limits = httpx.Limits(max_connections=max_connections, max_keepalive_connections=max_connections)
-        self._http = httpx.AsyncClient(limits=limits, trust_env=False)
+    _transport = httpx.AsyncClient
 
     async def aclose(self) -> None:
         await self._http.aclose()
@@ -597,45 +697,40 @@ class AsyncGLFeatClient(_Base):
     async def __aexit__(self, *exc) -> None:
         await self.aclose()
 
+    # ------------------------------------------------------------------------------------------- transport
     async def _send(self, call: _Call, server_url: str | None = None):
-        attempt = 0
+        """As :meth:`GLFeatClient._send`, awaiting the sends and sleeps."""
+        exchange = _Exchange(self, call, server_url)
         while True:
-            attempt += 1
-            if server_url is None:
-                server, wait = self.pool.choose()
-                if wait > 0:
-                    await asyncio.sleep(wait)
-            else:
-                server = self.pool.get(server_url)
-            self.pool.begin(server)
+            step = exchange.next_step()
+            if isinstance(step, _Done):
+                return step.result
+            if isinstance(step, _Sleep):
+                await asyncio.sleep(step.seconds)
+                continue
             try:
-                response = await self._http.request(**self._request_kwargs(call, server))
-            except httpx.TransportError as exc:
-                result, err, backoff = self._outcome(call, server, attempt, exc=exc)
-            except BaseException:  # cancelled
-                self.pool.end(server, ok=False)
+                answer = await self._answer(step.request)
+            except BaseException:  # cancelled while waiting for the answer
+                exchange.abandon()
                 raise
-            else:
-                result, err, backoff = self._outcome(call, server, attempt, response=response)
-            if err is None:
-                return result
-            if backoff is None:
-                err.attempts = attempt
-                raise err
-            await asyncio.sleep(backoff)
+            exchange.receive(answer)
 
+    async def _answer(self, request: dict[str, Any]) -> httpx.Response | httpx.TransportError:
+        try:
+            return await self._http.request(**request)
+        except httpx.TransportError as exc:
+            return exc
+
+    # -------------------------------------------------------------------------------------------- endpoints
     async def extract(self, image: ImageSource, options: ExtractOptions | None = None, **kwargs) -> Features:
         """As :meth:`GLFeatClient.extract`."""
-        opts = _options(options, kwargs)
-        upload = await asyncio.to_thread(_prepare, image, opts)
-        return _finish(await self._send(_extract_call(upload, opts)), upload)
+        call = await asyncio.to_thread(_extract_call, image, _options(options, kwargs))
+        return await self._send(call)
 
     async def extract_batch(self, images: Sequence[ImageSource], options: ExtractOptions | None = None, **kwargs):
         """As :meth:`GLFeatClient.extract_batch`."""
-        opts = _options(options, kwargs)
-        uploads = await asyncio.to_thread(lambda: [_prepare(im, opts) for im in images])
-        results = await self._send(_batch_call(uploads, opts))
-        return [_finish(r, u) for r, u in zip(results, uploads, strict=True)]
+        call = await asyncio.to_thread(_batch_call, images, _options(options, kwargs))
+        return await self._send(call)
 
     async def extract_many(
         self,
@@ -652,76 +747,52 @@ class AsyncGLFeatClient(_Base):
         **kwargs,
     ):
         """As :meth:`GLFeatClient.extract_many` (the h5 file is written from the event loop's thread)."""
-        from . import batch
-
         opts = _options(options, kwargs)
-        jobs = batch.resolve_images(images, root)
+        jobs = resolve_images(images, root)
         if concurrency is None:
             concurrency = await self.default_concurrency()
-        return await batch.run_async(
+        return await run_async(
             lambda src: self.extract(src, opts), jobs, out, opts, concurrency, progress, on_error, overwrite, on_result
         )
 
     async def match(
         self, a, b, options: MatchOptions | None = None, *, extract_options: ExtractOptions | None = None, **kwargs
     ):
-        """As :meth:`GLFeatClient.match`."""
-        extract_kw, match_kw = split_options(kwargs)
-        eopts = (extract_options or ExtractOptions()).replace(**extract_kw)
-        mopts = (options or MatchOptions()).replace(**match_kw)
-        if not _is_features(a) and not _is_features(b) and not eopts.downscale_upload:
-            u0, u1 = await asyncio.to_thread(lambda: (to_upload(a), to_upload(b)))
-            return await self._send(_match_images_call(u0, u1, eopts, mopts))
-        f0, f1 = await asyncio.gather(
-            _ready(a) if _is_features(a) else self.extract(a, eopts),
-            _ready(b) if _is_features(b) else self.extract(b, eopts),
-        )
+        """As :meth:`GLFeatClient.match` (images that are extracted first are extracted concurrently)."""
+        eopts, mopts = _match_options(options, extract_options, kwargs)
+        if _match_by_images(a, b, eopts):
+            return await self._send(await asyncio.to_thread(_match_images_call, a, b, eopts, mopts))
+        f0, f1 = await asyncio.gather(*(self._features(x, eopts) for x in (a, b)))
         return await self._send(_match_features_call(f0, f1, mopts))
 
+    async def _features(self, x, options: ExtractOptions) -> Features:
+        return x if _is_features(x) else await self.extract(x, options)
+
     async def info(self, url: str | None = None) -> dict:
-        return await self._send(_Call("GET", "/info", _json), url)
+        """As :meth:`GLFeatClient.info`."""
+        return await self._send(_info_call(), url)
 
     async def health(self) -> dict[str, str]:
-        async def one(s: _Server) -> str:
-            try:
-                r = await self._http.get(s.url + "/readyz", timeout=self.timeout, headers=self.headers)
-            except httpx.TransportError:
-                return "unreachable"
-            return "ready" if r.status_code == 200 else str(_safe_json(r).get("status", r.status_code))
-
-        states = await asyncio.gather(*(one(s) for s in self.pool.servers))
-        return dict(zip(self.urls, states, strict=True))
+        """As :meth:`GLFeatClient.health` (all servers asked at once)."""
+        answers = await asyncio.gather(*(self._answer(self._request(_READYZ, s)) for s in self.pool.servers))
+        return {s.url: _readiness(a) for s, a in zip(self.pool.servers, answers, strict=True)}
 
     async def wait_ready(self, timeout_s: float = 120.0, every_s: float = 0.2) -> None:
+        """As :meth:`GLFeatClient.wait_ready`."""
         end = time.monotonic() + timeout_s
-        while True:
-            states = await self.health()
-            if all(v == "ready" for v in states.values()):
-                return
-            if time.monotonic() >= end:
-                raise TransportError(f"servers not ready after {timeout_s:g} s: {states}")
+        while not _all_ready(await self.health(), end, timeout_s):
             await asyncio.sleep(every_s)
 
     async def default_concurrency(self) -> int:
-        async def one(s: _Server):
+        """As :meth:`GLFeatClient.default_concurrency` (all servers asked at once)."""
+
+        async def info(url: str) -> dict | None:
             try:
-                return await self._send(_Call("GET", "/info", _json, retry=False), s.url)
+                return await self._send(_info_call(retry=False), url)
             except GLFeatError:
                 return None
 
-        return self._concurrency_from(list(await asyncio.gather(*(one(s) for s in self.pool.servers))))
-
-
-async def _ready(value):
-    return value
-
-
-def _safe_json(response: httpx.Response) -> dict:
-    try:
-        body = response.json()
-    except ValueError:
-        return {}
-    return body if isinstance(body, dict) else {}
+        return _concurrency_from(list(await asyncio.gather(*map(info, self.urls))))
 
 
 def _flatten(urls: Iterable) -> list[str]:

@@ -23,14 +23,15 @@ import signal
 import threading
 from collections import OrderedDict
 from collections.abc import Iterable, Sequence
-from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from pathlib import Path
+from typing import Self
 
 import h5py
 import numpy as np
 
 from glfeat_contract import wire
 
+from .batch import in_threads
 from .options import ExtractOptions, MatchOptions
 
 FEATURE_KEYS = ("keypoints", "descriptors", "scores", "image_size")
@@ -107,8 +108,75 @@ def _check_consistent(group: h5py.Group) -> bool:
         return False
 
 
-# ------------------------------------------------------------------------------------------------- features.h5
-class FeaturesWriter:
+# ------------------------------------------------------------------------------------------------- h5 writers
+class _GroupWriter:
+    """An h5 file written one complete group at a time, from one thread, so that a later run can resume it.
+
+    Opening it keeps the groups an earlier run completed (:attr:`groups`: those holding all of ``KEYS`` that
+    :meth:`_intact` accepts) and removes the others. ``setup`` (JSON) is how this run makes the file, recorded in the
+    root attribute ``ATTR``: a file made otherwise, or holding groups not written by this client, is refused (with
+    ``MISMATCH`` or ``FOREIGN``). Each :meth:`_write_group` is atomic with respect to Ctrl-C / SIGTERM and is
+    flushed to disk before it returns.
+    """
+
+    KEYS: tuple[str, ...]
+    ATTR: str
+    FOREIGN: str  # message; {path}
+    MISMATCH: str  # message; {path}, {have}, {want}
+
+    def __init__(self, path: str | os.PathLike, setup: str | None, overwrite: bool):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if overwrite and self.path.exists():
+            self.path.unlink()
+        # h5py's default (earliest) format: a killed writer leaves no "file is open" flag that would block readers
+        self.file = _open_for_append(self.path)
+        try:
+            complete, partial = _complete_groups(self.file, self.KEYS)
+            bad = [n for n in complete if not self._intact(self.file[n])]
+            for name in partial + bad:
+                del self.file[name]
+            self.groups: set[str] = set(complete) - set(bad)
+            if setup is not None:
+                have = self.file.attrs.get(self.ATTR)
+                if have is None and self.groups:
+                    raise ValueError(self.FOREIGN.format(path=self.path))
+                if have is not None and not _same_options(have, setup):
+                    raise ValueError(self.MISMATCH.format(path=self.path, have=have, want=setup))
+                self.file.attrs[self.ATTR] = setup
+            self.file.flush()
+        except BaseException:
+            self.file.close()
+            raise
+
+    def _intact(self, group: h5py.Group) -> bool:
+        """Whether a group that holds all ``KEYS`` is whole (a subclass checks more)."""
+        return True
+
+    def _write_group(self, key: str, datasets: dict[str, np.ndarray], attrs: dict[str, str] | None = None) -> None:
+        """Store one group (replacing an earlier one of that key); the last of ``datasets`` completes it."""
+        with deferred_signals():
+            if key in self.file:
+                del self.file[key]
+            group = self.file.create_group(key)
+            for name, data in datasets.items():
+                group.create_dataset(name, data=data)
+            self.file.attrs.update(attrs or {})
+            self.file.flush()
+        self.groups.add(key)
+
+    def close(self) -> None:
+        if self.file.id.valid:
+            self.file.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class FeaturesWriter(_GroupWriter):
     """Writes an hloc ``features.h5``, one image at a time, from one thread.
 
     Opening it keeps the complete images of an earlier run (:attr:`names`) and removes incomplete ones. Each
@@ -124,36 +192,24 @@ class FeaturesWriter:
         ValueError: the file holds features of other options, or features not written by this client.
     """
 
+    KEYS = FEATURE_KEYS
+    ATTR = ATTR_OPTIONS
+    FOREIGN = "{path} holds features not written by glfeat-client; use overwrite or another file"
+    MISMATCH = (
+        "{path} was written with options {have}, this run has {want}; use the same options, overwrite, or another file"
+    )
+
     def __init__(self, path: str | os.PathLike, options: ExtractOptions | None = None, overwrite: bool = False):
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        if overwrite and self.path.exists():
-            self.path.unlink()
-        # h5py's default (earliest) format: a killed writer leaves no "file is open" flag that would block readers
-        self.file = _open_for_append(self.path)
-        try:
-            complete, partial = _complete_groups(self.file, FEATURE_KEYS)
-            bad = [n for n in complete if not _check_consistent(self.file[n])]
-            for name in partial + bad:
-                del self.file[name]
-            self.names: set[str] = set(complete) - set(bad)
-            if options is not None:
-                want = json.dumps(dataclasses.asdict(options), sort_keys=True)
-                have = self.file.attrs.get(ATTR_OPTIONS)
-                if have is None and self.names:
-                    raise ValueError(
-                        f"{self.path} holds features not written by glfeat-client; use overwrite or another file"
-                    )
-                if have is not None and not _same_options(have, want):
-                    raise ValueError(
-                        f"{self.path} was written with options {have}, this run has {want}; "
-                        "use the same options, overwrite, or another file"
-                    )
-                self.file.attrs[ATTR_OPTIONS] = want
-            self.file.flush()
-        except BaseException:
-            self.file.close()
-            raise
+        setup = None if options is None else json.dumps(dataclasses.asdict(options), sort_keys=True)
+        super().__init__(path, setup, overwrite)
+
+    @property
+    def names(self) -> set[str]:
+        """The images stored."""
+        return self.groups
+
+    def _intact(self, group: h5py.Group) -> bool:
+        return _check_consistent(group)
 
     def __contains__(self, name: str) -> bool:
         return name in self.names
@@ -174,28 +230,13 @@ class FeaturesWriter:
         desc = np.asarray(features.descriptors)
         if desc.dtype not in (np.float16, np.float32):
             desc = desc.astype(np.float32)
-        with deferred_signals():
-            if name in self.file:
-                del self.file[name]
-            group = self.file.create_group(name)
-            group.create_dataset("keypoints", data=kp)
-            group.create_dataset("descriptors", data=np.ascontiguousarray(desc.T))
-            group.create_dataset("scores", data=np.asarray(features.scores, np.float32))
-            group.create_dataset("image_size", data=np.asarray(features.image_size, np.int64))  # last: completes it
-            if features.model and have is None:
-                self.file.attrs[ATTR_MODEL] = model
-            self.file.flush()
-        self.names.add(name)
-
-    def close(self) -> None:
-        if self.file.id.valid:
-            self.file.close()
-
-    def __enter__(self) -> FeaturesWriter:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+        datasets = {
+            "keypoints": kp,
+            "descriptors": np.ascontiguousarray(desc.T),
+            "scores": np.asarray(features.scores, np.float32),
+            "image_size": np.asarray(features.image_size, np.int64),
+        }
+        self._write_group(name, datasets, {ATTR_MODEL: model} if features.model and have is None else None)
 
 
 def list_names(path: str | os.PathLike) -> list[str]:
@@ -363,32 +404,21 @@ def mutual_nn(desc0: np.ndarray, desc1: np.ndarray, ratio: float | None = None, 
     return matches, scores
 
 
-class MatchesWriter:
+class MatchesWriter(_GroupWriter):
     """Writes an hloc ``matches.h5`` resumably (as :class:`FeaturesWriter`); :attr:`pairs` holds the done ones."""
 
+    KEYS = MATCH_KEYS
+    ATTR = ATTR_MATCHER
+    FOREIGN = "{path} holds matches not written by glfeat-client; overwrite it"
+    MISMATCH = "{path} was matched with {have}, this run with {want}; overwrite it"
+
     def __init__(self, path: str | os.PathLike, matcher: dict | None = None, overwrite: bool = False):
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        if overwrite and self.path.exists():
-            self.path.unlink()
-        self.file = _open_for_append(self.path)
-        try:
-            complete, partial = _complete_groups(self.file, MATCH_KEYS)
-            for name in partial:
-                del self.file[name]
-            self.pairs = set(complete)
-            if matcher is not None:
-                want = json.dumps(matcher, sort_keys=True)
-                have = self.file.attrs.get(ATTR_MATCHER)
-                if have is not None and not _same_options(have, want):
-                    raise ValueError(f"{self.path} was matched with {have}, this run with {want}; overwrite it")
-                if have is None and self.pairs:
-                    raise ValueError(f"{self.path} holds matches not written by glfeat-client; overwrite it")
-                self.file.attrs[ATTR_MATCHER] = want
-            self.file.flush()
-        except BaseException:
-            self.file.close()
-            raise
+        super().__init__(path, None if matcher is None else json.dumps(matcher, sort_keys=True), overwrite)
+
+    @property
+    def pairs(self) -> set[str]:
+        """The ``matches.h5`` groups (:func:`names_to_pair`) stored."""
+        return self.groups
 
     def __contains__(self, pair: tuple[str, str]) -> bool:
         return names_to_pair(*pair) in self.pairs or names_to_pair(pair[1], pair[0]) in self.pairs
@@ -400,25 +430,7 @@ class MatchesWriter:
         s0 = np.zeros(n0, np.float32)
         m0[matches[:, 0]] = matches[:, 1]
         s0[matches[:, 0]] = np.asarray(scores, np.float32)
-        key = names_to_pair(name0, name1)
-        with deferred_signals():
-            if key in self.file:
-                del self.file[key]
-            group = self.file.create_group(key)
-            group.create_dataset("matches0", data=m0)
-            group.create_dataset("matching_scores0", data=s0)
-            self.file.flush()
-        self.pairs.add(key)
-
-    def close(self) -> None:
-        if self.file.id.valid:
-            self.file.close()
-
-    def __enter__(self) -> MatchesWriter:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+        self._write_group(names_to_pair(name0, name1), {"matches0": m0, "matching_scores0": s0})
 
 
 def read_matches(path_or_file, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
@@ -516,37 +528,21 @@ def match_pairs(
 
 
 def _match_on_service(client, todo, cache, writer: MatchesWriter, opts: MatchOptions, concurrency: int, bar):
-    pool = ThreadPoolExecutor(max_workers=max(1, concurrency), thread_name_prefix="glfeat-match")
-    pending = {}
-    it = iter(todo)
+    def jobs():  # drawn in this thread, which alone reads the h5 file
+        for a, b in todo:
+            yield a, b, cache[a], cache[b]
 
-    def submit() -> bool:
-        pair = next(it, None)
-        if pair is None:
-            return False
-        f0, f1 = cache[pair[0]], cache[pair[1]]
-        pending[pool.submit(client.match, f0, f1, opts)] = (pair, len(f0.keypoints))
-        return True
+    def store(job, future) -> None:
+        a, b, f0, _ = job
+        result = future.result()
+        m, s = np.asarray(result.matches).reshape(-1, 2), np.asarray(result.match_scores)
+        if opts.geometry is not None:
+            inl = np.zeros(len(m), bool) if result.inliers is None else np.asarray(result.inliers, bool)
+            m, s = m[inl], s[inl]
+        writer.write(a, b, m, s, len(f0.keypoints))
+        bar.update(1)
 
-    try:
-        while len(pending) < concurrency and submit():
-            pass
-        while pending:
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in done:
-                (a, b), n0 = pending.pop(fut)
-                result = fut.result()
-                m, s = np.asarray(result.matches).reshape(-1, 2), np.asarray(result.match_scores)
-                if opts.geometry is not None:
-                    inl = np.zeros(len(m), bool) if result.inliers is None else np.asarray(result.inliers, bool)
-                    m, s = m[inl], s[inl]
-                writer.write(a, b, m, s, n0)
-                bar.update(1)
-                submit()
-    finally:
-        for fut in pending:
-            fut.cancel()
-        pool.shutdown(wait=False, cancel_futures=True)
+    in_threads(jobs(), concurrency, lambda job: client.match(job[2], job[3], opts), store, name="glfeat-match")
 
 
 def _same_options(have: str, want: str) -> bool:

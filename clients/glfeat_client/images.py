@@ -116,6 +116,11 @@ def map_back(keypoints: np.ndarray, scale: tuple[float, float]) -> np.ndarray:
     return ((np.asarray(keypoints, np.float32) + 0.5) * s - 0.5).astype(np.float32)
 
 
+def _open(source: str | os.PathLike | bytes | bytearray | memoryview) -> Image.Image:
+    """The image of a path or of encoded bytes, opened lazily (only its header is read until pixels are asked for)."""
+    return Image.open(io.BytesIO(bytes(source)) if isinstance(source, bytes | bytearray | memoryview) else source)
+
+
 def _exif(im: Image.Image):
     try:
         return im.getexif()
@@ -130,8 +135,7 @@ def oriented_size(source: ImageSource) -> tuple[int, int]:
     """
     if isinstance(source, np.ndarray):
         return int(source.shape[1]), int(source.shape[0])
-    fp = io.BytesIO(bytes(source)) if isinstance(source, bytes | bytearray | memoryview) else source
-    with Image.open(fp) as im:
+    with _open(source) as im:
         width, height = im.size
         if _exif(im).get(EXIF_ORIENTATION, 1) in (5, 6, 7, 8):
             width, height = height, width
@@ -146,8 +150,7 @@ def exif_focal_px(source: ImageSource) -> float | None:
     """
     if isinstance(source, np.ndarray):
         return None
-    fp = io.BytesIO(bytes(source)) if isinstance(source, bytes | bytearray | memoryview) else source
-    with Image.open(fp) as im:
+    with _open(source) as im:
         exif = _exif(im)
         if not exif:
             return None
@@ -178,8 +181,7 @@ def exif_make_model(source: ImageSource) -> str | None:
     """``"Make Model"`` of the camera from EXIF, or None."""
     if isinstance(source, np.ndarray):
         return None
-    fp = io.BytesIO(bytes(source)) if isinstance(source, bytes | bytearray | memoryview) else source
-    with Image.open(fp) as im:
+    with _open(source) as im:
         exif = _exif(im)
         parts = [str(exif.get(tag, "")).strip("\x00 ") for tag in (EXIF_MAKE, EXIF_MODEL)]
     return " ".join(p for p in parts if p) or None

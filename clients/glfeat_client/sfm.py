@@ -37,9 +37,8 @@ log = logging.getLogger("glfeat_client")
 CAMERA_MODES = ("auto", "single", "per_image")
 #: COLMAP's focal length guess without EXIF: 1.2 times the long side.
 DEFAULT_FOCAL_FACTOR = 1.2
-# Lowe's ratio (both directions) of the matcher when the caller sets none. Mutual NN alone let repeated structure
-# through: on castle-P19 one image was registered in the wrong place; with 0.95 all 19 are right, and on the held-out
-# Herz-Jesus-P8 the median camera-centre error fell from 0.0100 to 0.0083 (0.90: 0.0093). Pass ratio=1.0 to disable.
+#: Lowe's ratio (both directions) of the matcher when the caller sets none: mutual nearest neighbours alone let
+#: matches on repeated structure through, which can register an image in the wrong place. ``ratio=1.0`` disables it.
 SFM_RATIO = 0.95
 
 

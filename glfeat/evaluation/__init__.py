@@ -9,7 +9,16 @@ Importable for checkpoint selection during training::
 Command line: ``python -m glfeat.evaluation {hpatches,pose} --help``.
 """
 
-from .baselines import METHODS, Extractor, as_extractor, build_extractor, build_extractors, from_model, limit_keypoints
+from .baselines import (
+    ALIKE_METHODS,
+    METHODS,
+    Extractor,
+    as_extractor,
+    build_extractor,
+    build_extractors,
+    from_model,
+    limit_keypoints,
+)
 from .hpatches import (
     corner_error,
     estimate_homography,
@@ -38,6 +47,7 @@ from .pose import (
 )
 
 __all__ = [
+    "ALIKE_METHODS",
     "METHODS",
     "Extractor",
     "as_extractor",

@@ -1,9 +1,11 @@
 """Command line of the benchmarks.
 
     python -m glfeat.evaluation hpatches --root DIR --methods glfeat,alike-n,sift,orb --weights CKPT \\
-        --threshold 3 --max-keypoints 5000 --json hpatches.json
-    python -m glfeat.evaluation pose --root DIR/posed/strecha --scenes Herz-Jesus-P8 --methods sift,alike-n \\
-        --json pose.json
+        --shared-weights DIR --threshold 3 --max-keypoints 5000 --json hpatches.json
+    python -m glfeat.evaluation pose --data DIR --scenes Herz-Jesus-P8 --methods sift,orb --json pose.json
+
+``--root`` defaults to the benchmark's folder of the data root (``--data``, default ``$GLFEAT_DATA``); the alike-n
+methods read ``alike-n/alike-n.pth`` of ``--shared-weights`` (default ``$GLFEAT_SHARED_WEIGHTS``).
 
 All methods run in one invocation on the same pairs. The table goes to stdout, ``--json`` gets everything (per pair,
 per sequence / scene, per prefix, overall; infinite errors as ``null``).
@@ -19,8 +21,8 @@ import sys
 import time
 from pathlib import Path
 
-from ..data import data_root
-from .baselines import METHODS, build_extractors
+from ..data import DATA_ENV, SHARED_WEIGHTS_ENV, add_path_flag, alike_n_checkpoint, require_path
+from .baselines import ALIKE_METHODS, METHODS, build_extractors
 from .hpatches import HOMOGRAPHY_METHODS, evaluate_hpatches, format_hpatches_table
 from .pose import ESTIMATORS, evaluate_pose, format_pose_table
 
@@ -61,6 +63,9 @@ def _parser() -> argparse.ArgumentParser:
             help=f"comma-separated methods from {sorted(METHODS)} (default: glfeat,alike-n,sift,orb)",
         )
         sp.add_argument("--weights", help="GLFeat checkpoint for the 'glfeat' method (default: shipped weights)")
+        help_weights = "folder with alike-n/alike-n.pth, for the alike-n methods"
+        add_path_flag(sp, "--shared-weights", var=SHARED_WEIGHTS_ENV, help=help_weights)
+        add_path_flag(sp, "--data", var=DATA_ENV, help="data root, whose benchmark folder is the default --root")
         sp.add_argument("--max-keypoints", type=_positive_int, default=5000, help="per image (default 5000)")
         sp.add_argument("--resize", type=_positive_int, help="resize long edge to this many pixels before detection")
         sp.add_argument("--device", help="torch device of the networks (default: cuda if available, else cpu)")
@@ -69,7 +74,7 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
 
     hp = sub.add_parser("hpatches", help="HPatches homography benchmark (Rep, MS, MMA, MHA, NF)")
-    hp.add_argument("--root", type=Path, help="folder of sequences (default: $GLFEAT_DATA/homography)")
+    hp.add_argument("--root", type=Path, help="folder of sequences (default: DATA/homography)")
     hp.add_argument("--sequences", type=_names, help="comma-separated sequence names (default: all)")
     hp.add_argument("--threshold", type=_positive_float, default=3.0, help="pixels for Rep, MS, MMA@t, MHA@t")
     hp.add_argument("--homography-method", choices=HOMOGRAPHY_METHODS, default="ransac")
@@ -77,7 +82,7 @@ def _parser() -> argparse.ArgumentParser:
     common(hp)
 
     pp = sub.add_parser("pose", help="relative-pose AUC on posed scenes (Strecha)")
-    pp.add_argument("--root", type=Path, help="folder of scenes (default: $GLFEAT_DATA/posed/strecha)")
+    pp.add_argument("--root", type=Path, help="folder of scenes (default: DATA/posed/strecha)")
     pp.add_argument("--scenes", type=_names, help="comma-separated scene names (default: all)")
     pp.add_argument("--max-gap", type=_positive_int, default=3, help="pairs (i, i+d) for d = 1..max-gap (default 3)")
     pp.add_argument("--ransac-threshold", type=_positive_float, default=1.0, help="pixels (default 1)")
@@ -97,14 +102,20 @@ def _json_safe(obj):
     return obj
 
 
+#: The data root's folder each benchmark reads when ``--root`` is not given.
+DEFAULT_FOLDERS = {"hpatches": Path("homography"), "pose": Path("posed") / "strecha"}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
-    unknown = [m for m in args.methods if m not in METHODS]
-    if unknown or not args.methods:
-        parser.error(f"unknown methods {unknown}; choose from {sorted(METHODS)}")
-    if len(set(args.methods)) != len(args.methods):
-        parser.error(f"duplicate methods in {args.methods}")
+    _check_methods(parser, args.methods)
+    try:
+        root = _benchmark_root(args)
+        alike_weights = _alike_weights(args)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
 
     import cv2
     import torch
@@ -116,10 +127,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
         cv2.setNumThreads(args.threads)
-
     try:
         extractors = build_extractors(
-            args.methods, max_keypoints=args.max_keypoints, weights=args.weights, device=args.device, resize=args.resize
+            args.methods,
+            max_keypoints=args.max_keypoints,
+            weights=args.weights,
+            device=args.device,
+            resize=args.resize,
+            alike_weights=alike_weights,
         )
     except WeightsNotFoundError as exc:
         hint = " (pass --weights PATH or leave 'glfeat' out of --methods)" if "glfeat" in args.methods else ""
@@ -128,36 +143,11 @@ def main(argv: list[str] | None = None) -> int:
 
     start = time.perf_counter()
     try:
-        if args.benchmark == "hpatches":
-            root = args.root or data_root() / "homography"
-            results = evaluate_hpatches(
-                root,
-                extractors,
-                threshold=args.threshold,
-                max_keypoints=args.max_keypoints,
-                sequences=args.sequences,
-                homography_method=args.homography_method,
-                progress=not args.quiet,
-            )
-            table = format_hpatches_table(results, per_sequence=not args.no_per_sequence)
-        else:
-            root = args.root or data_root() / "posed" / "strecha"
-            results = evaluate_pose(
-                root,
-                args.scenes,
-                extractors,
-                max_keypoints=args.max_keypoints,
-                max_gap=args.max_gap,
-                threshold=args.ransac_threshold,
-                estimator=args.estimator,
-                progress=not args.quiet,
-            )
-            table = format_pose_table(results)
+        results, table = BENCHMARKS[args.benchmark](args, root, extractors)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     elapsed = time.perf_counter() - start
-
     results["settings"].update(
         methods=args.methods,
         weights=args.weights,
@@ -167,13 +157,73 @@ def main(argv: list[str] | None = None) -> int:
         wall_seconds=elapsed,
         versions={"python": platform.python_version(), "torch": torch.__version__, "opencv": cv2.__version__},
     )
+    _report(args, results, table, elapsed)
+    return 0
+
+
+def _check_methods(parser: argparse.ArgumentParser, methods: list[str]) -> None:
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown or not methods:
+        parser.error(f"unknown methods {unknown}; choose from {sorted(METHODS)}")
+    if len(set(methods)) != len(methods):
+        parser.error(f"duplicate methods in {methods}")
+
+
+def _benchmark_root(args: argparse.Namespace) -> Path:
+    """``--root``, else the benchmark's folder of the data root (``--data``, default ``$GLFEAT_DATA``)."""
+    if args.root is not None:
+        return args.root
+    data = require_path(args.data, "--root DIR or --data DIR", DATA_ENV, f"{args.benchmark} data")
+    return data / DEFAULT_FOLDERS[args.benchmark]
+
+
+def _alike_weights(args: argparse.Namespace) -> Path | None:
+    """The ALIKE-N checkpoint of ``--shared-weights`` (default ``$GLFEAT_SHARED_WEIGHTS``) if a method needs it."""
+    needing = [m for m in args.methods if m in ALIKE_METHODS]
+    if not needing:
+        return None
+    what = f"ALIKE-N checkpoint for {','.join(needing)}"
+    return alike_n_checkpoint(require_path(args.shared_weights, "--shared-weights DIR", SHARED_WEIGHTS_ENV, what))
+
+
+def _hpatches(args: argparse.Namespace, root: Path, extractors: dict) -> tuple[dict, str]:
+    results = evaluate_hpatches(
+        root,
+        extractors,
+        threshold=args.threshold,
+        max_keypoints=args.max_keypoints,
+        sequences=args.sequences,
+        homography_method=args.homography_method,
+        progress=not args.quiet,
+    )
+    return results, format_hpatches_table(results, per_sequence=not args.no_per_sequence)
+
+
+def _pose(args: argparse.Namespace, root: Path, extractors: dict) -> tuple[dict, str]:
+    results = evaluate_pose(
+        root,
+        args.scenes,
+        extractors,
+        max_keypoints=args.max_keypoints,
+        max_gap=args.max_gap,
+        threshold=args.ransac_threshold,
+        estimator=args.estimator,
+        progress=not args.quiet,
+    )
+    return results, format_pose_table(results)
+
+
+#: Benchmark name -> ``(args, root, extractors) -> (results, table)``.
+BENCHMARKS = {"hpatches": _hpatches, "pose": _pose}
+
+
+def _report(args: argparse.Namespace, results: dict, table: str, elapsed: float) -> None:
     print(table)
     print(f"\n{args.benchmark}: {len(args.methods)} methods in {elapsed:.1f} s")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(_json_safe(results), indent=1, allow_nan=False) + "\n")
         print(f"wrote {args.json}")
-    return 0
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ methods run in one invocation on the same image pairs.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,11 +17,11 @@ import cv2
 import numpy as np
 import torch
 
-from ..data import weights_root
 from ..features import Features
 from ..match import mutual_nn_match, mutual_nn_match_hamming
 
 __all__ = [
+    "ALIKE_METHODS",
     "METHODS",
     "Extractor",
     "as_extractor",
@@ -84,12 +85,24 @@ class Extractor:
         return mutual_nn_match(feats0.descriptors, feats1.descriptors)[0]
 
 
-def limit_keypoints(feats: Features, max_keypoints: int | None) -> Features:
-    """Keep the ``max_keypoints`` highest-scoring keypoints of numpy features (all of them for ``None``)."""
-    if max_keypoints is None or len(feats) <= max_keypoints:
+def limit_keypoints(feats: Features, max_keypoints: int) -> Features:
+    """Keep the ``max_keypoints`` highest-scoring keypoints of numpy features (all of them for 0)."""
+    if not max_keypoints or len(feats) <= max_keypoints:
         return feats
     keep = np.argsort(-feats.scores, kind="stable")[:max_keypoints]
     return Features(feats.keypoints[keep], feats.scores[keep], feats.descriptors[keep], feats.image_size)
+
+
+def extract_timed(
+    extractor: Extractor, images: Iterable[np.ndarray], max_keypoints: int | None
+) -> tuple[list[Features], list[float]]:
+    """The features of each image, cut to ``max_keypoints`` (:func:`limit_keypoints`), and the seconds each took."""
+    feats, seconds = [], []
+    for image in images:
+        start = time.perf_counter()
+        feats.append(limit_keypoints(extractor(image), max_keypoints))
+        seconds.append(time.perf_counter() - start)
+    return feats, seconds
 
 
 def as_extractor(name: str, value) -> Extractor:
@@ -130,27 +143,29 @@ def from_model(name: str, model, max_keypoints: int | None = 5000, **extract_opt
     return Extractor(name, fn, "float")
 
 
-def _glfeat(max_keypoints, weights, device, resize, **options) -> Extractor:
+def _glfeat(max_keypoints, weights, device, resize, alike_weights, **options) -> Extractor:
     from ..model import GLFeat
 
     model = GLFeat.from_pretrained(weights or "default", device=device)
     return from_model("glfeat", model, max_keypoints, resize=resize, **options)
 
 
-def _alike_n(max_keypoints, weights, device, resize, **options) -> Extractor:
-    from ..model import GLFeat
+def _alike_n(max_keypoints, weights, device, resize, alike_weights, **options) -> Extractor:
+    from ..model import GLFeat, WeightsNotFoundError
 
-    model = GLFeat.from_pretrained(weights_root() / "alike-n" / "alike-n.pth", device=device)
+    if alike_weights is None:
+        raise WeightsNotFoundError("the alike-n methods need the ALIKE-N checkpoint (alike_weights: alike-n.pth)")
+    model = GLFeat.from_pretrained(alike_weights, device=device)
     return from_model("alike-n", model, max_keypoints, resize=resize, **options)
 
 
 def _multiscale(name: str, factory, preset_name: str):
     """A network method (``factory``: "glfeat" or "alike-n") at the scales of a multi-scale preset."""
 
-    def build(max_keypoints, weights, device, resize) -> Extractor:
+    def build(max_keypoints, weights, device, resize, alike_weights) -> Extractor:
         from ..config import preset
 
-        ext = factory(max_keypoints, weights, device, resize, scales=preset(preset_name).scales)
+        ext = factory(max_keypoints, weights, device, resize, alike_weights, scales=preset(preset_name).scales)
         return Extractor(name, ext.fn, ext.descriptor_kind)
 
     return build
@@ -194,23 +209,24 @@ def _root(desc: np.ndarray) -> np.ndarray:
     return np.sqrt(desc / np.maximum(np.abs(desc).sum(axis=1, keepdims=True), 1e-12))
 
 
-def _sift(max_keypoints, weights, device, resize) -> Extractor:
+def _sift(max_keypoints, weights, device, resize, alike_weights) -> Extractor:
     return _opencv("sift", cv2.SIFT_create(nfeatures=max_keypoints or 0), max_keypoints, resize, _l2)
 
 
-def _rootsift(max_keypoints, weights, device, resize) -> Extractor:
+def _rootsift(max_keypoints, weights, device, resize, alike_weights) -> Extractor:
     return _opencv("rootsift", cv2.SIFT_create(nfeatures=max_keypoints or 0), max_keypoints, resize, _root)
 
 
-def _orb(max_keypoints, weights, device, resize) -> Extractor:
+def _orb(max_keypoints, weights, device, resize, alike_weights) -> Extractor:
     # ORB's default of 500 features is replaced by the common budget; nfeatures=0 is not "unlimited" for ORB
     orb = cv2.ORB_create(nfeatures=max_keypoints if max_keypoints is not None else 100000)
     return _opencv("orb", orb, max_keypoints, resize, None, "binary")
 
 
-#: Method name -> factory ``(max_keypoints, weights, device, resize) -> Extractor``. ``weights`` only matters for
-#: the "glfeat" methods (a GLFeat checkpoint path; ``None`` = the shipped "default" weights). "glfeat-ms3" and
-#: "glfeat-ms5" are GLFeat at the scales of the presets of those names (single-scale "glfeat" is the paper's).
+#: Method name -> factory ``(max_keypoints, weights, device, resize, alike_weights) -> Extractor``. ``weights`` only
+#: matters for the "glfeat" methods (a GLFeat checkpoint path; ``None`` = the shipped "default" weights),
+#: ``alike_weights`` only for the "alike-n" ones (the path of ``alike-n.pth``). "glfeat-ms3" and "glfeat-ms5" are
+#: GLFeat at the scales of the presets of those names (single-scale "glfeat" is the paper's).
 METHODS: dict[str, Callable[..., Extractor]] = {
     "glfeat": _glfeat,
     "glfeat-ms3": _multiscale("glfeat-ms3", _glfeat, "glfeat-ms3-n5000"),
@@ -223,6 +239,8 @@ METHODS: dict[str, Callable[..., Extractor]] = {
     "rootsift": _rootsift,
     "orb": _orb,
 }
+#: The methods that run the ALIKE-N checkpoint (``alike_weights`` of :func:`build_extractor`).
+ALIKE_METHODS = frozenset(n for n in METHODS if n.startswith("alike-n"))
 
 
 def build_extractor(
@@ -231,19 +249,23 @@ def build_extractor(
     weights: str | Path | None = None,
     device: str | None = None,
     resize: int | None = None,
+    alike_weights: str | Path | None = None,
 ) -> Extractor:
     """The extractor registered as ``name`` in :data:`METHODS`.
 
     Args:
         max_keypoints: at most this many keypoints per image (best score / detector response first).
         weights: GLFeat checkpoint for ``"glfeat"`` (ignored by the others).
+        alike_weights: the ALIKE-N checkpoint (``alike-n.pth``) for the :data:`ALIKE_METHODS` (ignored by the
+            others).
         device: torch device of the networks (default: CUDA when available, else CPU).
         resize: if set, images are resized so that their long edge is this many pixels before detection;
             keypoints are still returned in original pixels.
 
     Raises:
         ValueError: unknown name (the message lists :data:`METHODS`).
-        glfeat.WeightsNotFoundError: the network weights are missing.
+        glfeat.WeightsNotFoundError: the network weights are missing (or, for the :data:`ALIKE_METHODS`, not
+            given).
     """
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; choose from {sorted(METHODS)}")
@@ -251,7 +273,7 @@ def build_extractor(
         raise ValueError(f"max_keypoints must be a positive int or None, got {max_keypoints!r}")
     if resize is not None and (isinstance(resize, bool) or int(resize) < 32):
         raise ValueError(f"resize must be None or an int >= 32 (long edge in pixels), got {resize!r}")
-    return METHODS[name](max_keypoints, weights, device, resize)
+    return METHODS[name](max_keypoints, weights, device, resize, alike_weights)
 
 
 def build_extractors(names: Iterable[str], **kwargs) -> dict[str, Extractor]:

@@ -33,7 +33,6 @@ from __future__ import annotations
 import math
 import re
 import sys
-import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,7 +43,7 @@ import numpy as np
 from ..data import select_folders
 from ..features import Features
 from ..match import verify_geometry
-from .baselines import Extractor, limit_keypoints, normalise_extractors
+from .baselines import Extractor, extract_timed, normalise_extractors
 
 __all__ = [
     "DEFAULT_THRESHOLDS",
@@ -409,12 +408,10 @@ def evaluate_hpatches(
     for si, seq in enumerate(seqs):
         images = {i: read_image(p) for i, p in seq.images.items()}
         for name, extractor in extractors.items():
-            feats = {}
-            for i, image in images.items():
-                start = time.perf_counter()
-                feats[i] = limit_keypoints(extractor(image), max_keypoints)
-                seconds[name].append(time.perf_counter() - start)
-            counts[name][seq.name] = [len(f) for f in feats.values()]
+            extracted, took = extract_timed(extractor, images.values(), max_keypoints)
+            feats = dict(zip(images, extracted, strict=True))
+            seconds[name] += took
+            counts[name][seq.name] = [len(f) for f in extracted]
             for k, h in seq.homographies.items():
                 matches = extractor.match(feats[1], feats[k])
                 record = evaluate_pair(feats[1], feats[k], matches, h, threshold, thresholds, homography_method)

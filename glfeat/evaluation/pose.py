@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import math
 import sys
-import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,7 +35,7 @@ import cv2
 import numpy as np
 
 from ..data import select_folders
-from .baselines import Extractor, limit_keypoints, normalise_extractors
+from .baselines import Extractor, extract_timed, normalise_extractors
 from .hpatches import _table, read_image
 
 __all__ = [
@@ -291,11 +290,8 @@ def evaluate_pose(
         views = load_scene(scene_dir)
         images = [read_image(path) for _, path, _ in views]
         for name, extractor in extractors.items():
-            feats = []
-            for image in images:
-                start = time.perf_counter()
-                feats.append(limit_keypoints(extractor(image), max_keypoints))
-                seconds[name].append(time.perf_counter() - start)
+            feats, took = extract_timed(extractor, images, max_keypoints)
+            seconds[name] += took
             counts[name][scene_dir.name] = [len(f) for f in feats]
             for i in range(len(views)):
                 for j in range(i + 1, min(i + max_gap, len(views) - 1) + 1):

@@ -1,8 +1,12 @@
 """Command line (also ``glfeat train ...``):
 
-* ``python -m glfeat.training [train] --config CONFIG [--run-dir DIR] [--data-root DIR] [--steps N] ...``
-* ``python -m glfeat.training revalidate RUN_DIR [--temperatures 1 4 8]``
+* ``python -m glfeat.training [train] --config CONFIG [--run-dir DIR] [--data DIR] [--shared-weights DIR] ...``
+* ``python -m glfeat.training revalidate RUN_DIR [--temperatures 1 4 8] [--data DIR] [--shared-weights DIR]``
 * ``python -m glfeat.training export RUN_DIR --out glfeat/weights/glfeat.pth [--which best|revalidated|last|stepN]``
+
+The config's data paths are relative to the data root: ``--data`` (or ``--data-root``), default ``$GLFEAT_DATA``,
+else the config's ``data.root``. An ``alike-n`` start whose config names no ``model.alike_weights`` reads
+``alike-n/alike-n.pth`` of the shared-weights folder: ``--shared-weights``, default ``$GLFEAT_SHARED_WEIGHTS``.
 """
 
 from __future__ import annotations
@@ -12,6 +16,19 @@ import json
 import sys
 from pathlib import Path
 
+from ..data import DATA_ENV, SHARED_WEIGHTS_ENV, add_path_flag, alike_n_checkpoint
+
+
+def _add_path_flags(ap: argparse.ArgumentParser) -> None:
+    help_data = "data root the config's data paths are relative to; without one, the config's data.root"
+    add_path_flag(ap, "--data", "--data-root", dest="data_root", var=DATA_ENV, help=help_data)
+    help_weights = "folder with alike-n/alike-n.pth, for an alike-n start whose config names no model.alike_weights"
+    add_path_flag(ap, "--shared-weights", var=SHARED_WEIGHTS_ENV, help=help_weights)
+
+
+def _alike_weights(args: argparse.Namespace) -> Path | None:
+    return alike_n_checkpoint(args.shared_weights) if args.shared_weights is not None else None
+
 
 def _train_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
@@ -20,7 +37,7 @@ def _train_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--config", required=True, type=Path, help="a .json or .toml training config")
     ap.add_argument("--run-dir", type=Path, help="run folder (default: runs/<config name>)")
-    ap.add_argument("--data-root", type=Path, help="data root (default: $GLFEAT_DATA, else ../shared/data)")
+    _add_path_flags(ap)
     ap.add_argument("--steps", type=int, help="override schedule.steps (e.g. to extend a finished run)")
     ap.add_argument("--device", help="override device (auto, cpu, cuda)")
     ap.add_argument("--threads", type=int, help="override torch/OpenCV CPU threads")
@@ -56,7 +73,7 @@ def _revalidate_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("run_dir", type=Path)
     ap.add_argument("--temperatures", type=float, nargs="+", default=[1.0])
-    ap.add_argument("--data-root", type=Path)
+    _add_path_flags(ap)
     return ap
 
 
@@ -90,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
         from .trainer import revalidate
 
         try:
-            result = revalidate(args.run_dir, args.temperatures, args.data_root)
+            result = revalidate(args.run_dir, args.temperatures, args.data_root, alike_weights=_alike_weights(args))
         except ValueError as err:
             print(f"error: {err}", file=sys.stderr)
             return 2
@@ -115,7 +132,14 @@ def main(argv: list[str] | None = None) -> int:
         if changes:
             cfg = cfg.replace(**changes)
         run_dir = args.run_dir or Path("runs") / cfg.name
-        result = train(cfg, run_dir, args.data_root, resume=not args.no_resume, progress=not args.no_progress)
+        result = train(
+            cfg,
+            run_dir,
+            args.data_root,
+            resume=not args.no_resume,
+            progress=not args.no_progress,
+            alike_weights=_alike_weights(args),
+        )
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

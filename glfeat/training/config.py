@@ -23,7 +23,8 @@ class ModelConfig:
         gem: train GLFeat with the global enhancement module (``False``: the paper's "w.o. GEM" variant).
         start: ``"alike-n"`` (encoder + fusion from ALIKE-N, GEM at its initialisation), ``"scratch"``, or the path of
             a GLFeat checkpoint to fine-tune.
-        alike_weights: path of ``alike-n.pth``; default ``glfeat.data.weights_root() / "alike-n" / "alike-n.pth"``.
+        alike_weights: path of ``alike-n.pth``; ``None``: the checkpoint the trainer is given (command line:
+            ``alike-n/alike-n.pth`` of ``--shared-weights``).
         bn: ``"frozen"`` keeps BatchNorm running statistics (the pretrained ones) and trains only its affine
             parameters; ``"train"`` updates them from each batch (the usual from-scratch setting).
     """
@@ -132,11 +133,12 @@ class PosedConfig:
 class DataConfig:
     """Where the data comes from and how training and validation are split.
 
-    All paths are relative to the data root (``--data-root``, else ``$GLFEAT_DATA``, else ``../shared/data``).
-    ``../shared/data/homography`` is the test set and is never read by training or validation.
+    All paths are relative to the data root (the trainer's ``data_root_override``, else ``root``; command line:
+    ``--data``, default ``$GLFEAT_DATA``). Its ``homography/`` folder is the test set and is never read by training
+    or validation.
 
     Attributes:
-        root: the data root; ``None`` uses ``glfeat.data.data_root()``.
+        root: the data root when the trainer is given none.
         photo_dirs: folders searched recursively for training photos.
         val_photo_dirs: held-out photo folders (excluded from training) for validation homography pairs.
         posed_dir: folder of the posed scenes.

@@ -6,7 +6,7 @@ views ``(a, b)``, a 3x3 matrix that annotates matches between them:
 * ``kind == "homography"``: ``H_ab`` maps pixel coordinates of view a to view b (pixel centres at integers).
 * ``kind == "epipolar"``: the fundamental matrix ``F_ab`` with ``x_b^T F_ab x_a = 0`` for true correspondences.
 
-Posed scenes use the Strecha ``.camera`` layout (see ``../shared/data/posed/strecha/README``): K (3 lines),
+Posed scenes use the Strecha ``.camera`` layout (see the ``README`` of ``posed/strecha`` in the data): K (3 lines),
 distortion (1 line), R camera-to-world (3 lines), the camera centre C (1 line), ``w h``; a world point X projects as
 ``x ~ K R^T (X - C)``.
 

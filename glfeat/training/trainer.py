@@ -26,12 +26,15 @@ import platform
 import sys
 import time
 from collections import defaultdict
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
-from ..data import data_root, weights_root
+from ..config import GLFeatConfig
+from ..data import DATA_ENV, SHARED_WEIGHTS_ENV
 from ..model import GLFeat
 from .config import TrainConfig
 from .data import (
@@ -63,21 +66,32 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def alike_weights_path(cfg: TrainConfig) -> Path:
-    return Path(cfg.model.alike_weights) if cfg.model.alike_weights else weights_root() / "alike-n" / "alike-n.pth"
+def alike_weights_path(cfg: TrainConfig, alike_weights: str | Path | None = None) -> Path:
+    """The ALIKE-N checkpoint of an ``alike-n`` start: ``model.alike_weights`` if the config names one, else
+    ``alike_weights``.
+
+    Raises:
+        ValueError: neither is given.
+    """
+    if cfg.model.alike_weights:
+        return Path(cfg.model.alike_weights)
+    if alike_weights is None:
+        raise ValueError(
+            "model.start='alike-n' needs the ALIKE-N checkpoint: set model.alike_weights in the config or pass "
+            f"alike_weights (command line: --shared-weights DIR or ${SHARED_WEIGHTS_ENV})"
+        )
+    return Path(alike_weights)
 
 
-def build_model(cfg: TrainConfig) -> GLFeat:
-    """The network at its starting point (``model.start``)."""
-    from ..config import GLFeatConfig
-
+def build_model(cfg: TrainConfig, alike_weights: str | Path | None = None) -> GLFeat:
+    """The network at its starting point (``model.start``); ``alike_weights`` as in :func:`alike_weights_path`."""
     m = cfg.model
     if m.start == "scratch":
         torch.manual_seed(cfg.seed)
         model = GLFeat(GLFeatConfig(gem=m.gem))
         model.weights_name = "scratch"
     elif m.start == "alike-n":
-        path = alike_weights_path(cfg)
+        path = alike_weights_path(cfg, alike_weights)
         if not path.is_file():
             raise ValueError(f"model.start='alike-n' but the ALIKE-N weights {path} do not exist")
         sd = torch.load(path, map_location="cpu", weights_only=True)
@@ -91,6 +105,14 @@ def build_model(cfg: TrainConfig) -> GLFeat:
         if model.config.gem != m.gem:
             raise ValueError(f"checkpoint {path} has gem={model.config.gem} but model.gem={m.gem}")
     return model
+
+
+def build_architecture(cfg: TrainConfig) -> GLFeat:
+    """The network ``cfg`` trains, for loading a state dict into: the start's weights are only read where the
+    architecture comes from them (a checkpoint start)."""
+    if cfg.model.start in ("scratch", "alike-n"):
+        return GLFeat(GLFeatConfig(gem=cfg.model.gem))
+    return build_model(cfg)
 
 
 def set_train_mode(model: torch.nn.Module, bn: str) -> None:
@@ -261,38 +283,138 @@ def step_generator(seed: int, step: int, device: torch.device) -> torch.Generato
 
 
 # ------------------------------------------------------------------------------------------------------ train
-class Trainer:
-    """Everything a run needs; :meth:`run` trains to ``cfg.schedule.steps`` (resuming when possible)."""
+@dataclass
+class RunState:
+    """What the steps of :meth:`Trainer.run` hand on to each other.
 
-    def __init__(self, cfg: TrainConfig, run_dir: str | Path, data_root_override: str | Path | None = None) -> None:
+    Attributes:
+        model, optimizer: what is trained, and how.
+        log: the run's ``metrics.jsonl``.
+        step: optimisation steps done.
+        wall: seconds spent training and validating, over the whole run (resumes included).
+        best: ``{"score", "step", "metrics"}`` of the best validation so far.
+        resumed: whether the state was read from ``train_state.pth``.
+        adapt_only: the stage the parameters are set up for (``None`` before the first step).
+    """
+
+    model: GLFeat
+    optimizer: torch.optim.Optimizer
+    log: MetricsLog | None = None
+    step: int = 0
+    wall: float = 0.0
+    best: dict = field(default_factory=lambda: {"score": -math.inf, "step": None})
+    resumed: bool = False
+    adapt_only: bool | None = None
+
+
+class TrainWindow:
+    """Per-step statistics since the last ``train`` record; the record holds their means."""
+
+    MEANS = ("loss", "reward", "matches", "tp", "keypoints_per_image", "accepted")
+
+    def __init__(self) -> None:
+        self.values: dict[str, list[float]] = defaultdict(list)
+        self.restart_clock()
+
+    def restart_clock(self) -> None:
+        """Time the step rate from now (after a validation, which is not a training step)."""
+        self.start = time.perf_counter()
+
+    def add(self, stats: dict[str, float], kinds: list[str]) -> None:
+        """One step's summed triplet statistics and the kinds of its triplets."""
+        for k in self.MEANS:
+            self.values[k].append(stats.get(k, 0.0) / len(kinds))
+        self.values["precision"].append(stats.get("tp", 0.0) / max(stats.get("matches", 0.0), 1e-9))
+        self.values["epipolar"].append(kinds.count("epipolar") / len(kinds))
+
+    def record(self, step: int, sched: dict, wall: float) -> dict:
+        """The ``train`` record of the window."""
+        elapsed = time.perf_counter() - self.start
+        rec = {"type": "train", "step": step, **{k: float(np.mean(v)) for k, v in self.values.items()}}
+        rec.update(
+            theta=sched["theta"],
+            ramp=sched["ramp"],
+            adapt_only=sched["adapt_only"],
+            steps_per_second=len(self.values["loss"]) / max(elapsed, 1e-9),
+            wall_seconds=wall,
+        )
+        return rec
+
+    def reset(self) -> None:
+        """Start a new window."""
+        self.values = defaultdict(list)
+        self.restart_clock()
+
+
+class Trainer:
+    """Everything a run needs; :meth:`run` trains to ``cfg.schedule.steps`` (resuming when possible).
+
+    Args:
+        cfg: the run's config.
+        run_dir: the run folder (see the module docstring).
+        data_root_override: the data root the config's data paths are relative to; default ``cfg.data.root``.
+        alike_weights: the ALIKE-N checkpoint of an ``alike-n`` start whose config does not name one.
+
+    Raises:
+        ValueError: no data root (neither argument nor ``data.root``), or it is not a folder; the training and
+            validation data are inconsistent.
+    """
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        run_dir: str | Path,
+        data_root_override: str | Path | None = None,
+        alike_weights: str | Path | None = None,
+    ) -> None:
         self.cfg = cfg
         self.run_dir = Path(run_dir)
-        self.root = Path(data_root_override or cfg.data.root or data_root())
-        if not self.root.is_dir():
-            raise ValueError(f"data root {self.root} does not exist (set --data-root or GLFEAT_DATA)")
+        self.alike_weights = alike_weights
+        self.root = self._data_root(data_root_override)
         self.device = resolve_device(cfg.device)
+        self.val_photos, self.train_photos = self._split_photos()
         d = cfg.data
-        self.val_photos = list_images(self.root, d.val_photo_dirs) if cfg.validation.pairs else []
-        self.train_photos = list_images(self.root, d.photo_dirs, exclude=d.val_photo_dirs)
-        overlap = set(self.val_photos) & set(self.train_photos)
-        if overlap:
-            raise ValueError(f"{len(overlap)} validation photos are also training photos, e.g. {sorted(overlap)[0]}")
         self.homography = (
             HomographyTriplets(self.root, self.train_photos, d.homography, d.photometric)
             if d.epipolar_fraction < 1.0
             else None
         )
-        self.posed: PosedTriplets | None = None
-        posed_root = self.root / d.posed_dir
-        if d.epipolar_fraction > 0.0:
-            names = list(d.train_scenes) if d.train_scenes is not None else scene_names(posed_root)
-            names = [n for n in names if n != d.val_scene]
-            if not names:
-                raise ValueError(f"data.epipolar_fraction > 0 but no training scenes under {posed_root}")
-            self.posed = PosedTriplets(load_scenes(posed_root, names), d.posed, d.photometric)
+        self.posed = self._posed_triplets() if d.epipolar_fraction > 0.0 else None
         from .validate import Validator
 
         self.validator = Validator(cfg, self.root, self.val_photos)
+
+    def _data_root(self, override: str | Path | None) -> Path:
+        root = override or self.cfg.data.root
+        if root is None:
+            raise ValueError(
+                "no data root: pass data_root_override or set data.root in the config "
+                f"(command line: --data DIR or ${DATA_ENV})"
+            )
+        root = Path(root)
+        if not root.is_dir():
+            raise ValueError(f"data root {root} does not exist (command line: --data DIR or ${DATA_ENV})")
+        return root
+
+    def _split_photos(self) -> tuple[list[str], list[str]]:
+        """The validation and the training photos, which must not overlap."""
+        d = self.cfg.data
+        val = list_images(self.root, d.val_photo_dirs) if self.cfg.validation.pairs else []
+        train = list_images(self.root, d.photo_dirs, exclude=d.val_photo_dirs)
+        overlap = set(val) & set(train)
+        if overlap:
+            raise ValueError(f"{len(overlap)} validation photos are also training photos, e.g. {sorted(overlap)[0]}")
+        return val, train
+
+    def _posed_triplets(self) -> PosedTriplets:
+        """The triplets of the training scenes (``data.train_scenes``, default all but ``data.val_scene``)."""
+        d = self.cfg.data
+        posed_root = self.root / d.posed_dir
+        names = list(d.train_scenes) if d.train_scenes is not None else scene_names(posed_root)
+        names = [n for n in names if n != d.val_scene]
+        if not names:
+            raise ValueError(f"data.epipolar_fraction > 0 but no training scenes under {posed_root}")
+        return PosedTriplets(load_scenes(posed_root, names), d.posed, d.photometric)
 
     # -------------------------------------------------------------------------------------------- files
     def write_run_files(self) -> None:
@@ -357,124 +479,156 @@ class Trainer:
         return self.posed.sample(rng) if use_posed else self.homography.sample(rng)  # type: ignore[union-attr]
 
     def run(self, resume: bool = True, progress: bool = True) -> dict:
-        cfg = self.cfg
-        if cfg.threads:
-            torch.set_num_threads(cfg.threads)
+        """Train (or resume) to ``cfg.schedule.steps``.
+
+        Returns:
+            ``{"step", "best", "wall_seconds"}``.
+        """
+        self._limit_threads()
+        self.write_run_files()
+        state = self._start(resume)
+        set_train_mode(state.model, self.cfg.model.bn)
+        if not state.resumed:
+            self._validate_start(state, progress)
+        self._train_steps(state, progress)
+        self._write_run_info(state)
+        return {"step": state.step, "best": state.best, "wall_seconds": state.wall}
+
+    def _limit_threads(self) -> None:
+        if self.cfg.threads:
+            torch.set_num_threads(self.cfg.threads)
             import cv2
 
-            cv2.setNumThreads(cfg.threads)
-        self.write_run_files()
-        model = build_model(cfg).to(self.device)
-        optimizer = make_optimizer(model, cfg)
-        state_path = self.run_dir / STATE_FILE
-        step, wall, best = 0, 0.0, {"score": -math.inf, "step": None}
-        resumed = resume and state_path.exists()
-        if resumed:
-            state = torch.load(state_path, map_location=self.device, weights_only=False)
-            if _comparable(state["config"]) != _comparable(cfg.to_dict()):
-                raise ValueError(f"{state_path} was written by a different config")
-            model.load_state_dict(state["model"])
-            optimizer.load_state_dict(state["optimizer"])
-            step, wall, best = int(state["step"]), float(state["wall_seconds"]), state["best"]
-        log = MetricsLog(self.run_dir / METRICS_FILE, step if resumed else None)
-        info = {"machine": _machine(), "device": str(self.device), "threads": torch.get_num_threads()}
+            cv2.setNumThreads(self.cfg.threads)
 
-        def validate(at: int) -> dict:
-            nonlocal best
-            metrics = self.validator(model)
-            set_train_mode(model, cfg.model.bn)
-            rec = {"type": "val", "step": at, **metrics, "wall_seconds": wall}
-            ckpt = self.model_checkpoint(model, at, metrics, wall)
-            (self.run_dir / CHECKPOINT_DIR).mkdir(exist_ok=True)
-            _atomic_save(ckpt, self.run_dir / CHECKPOINT_DIR / f"step{at:06d}.pth")
-            # without any validation data (score NaN) there is nothing to select by: the latest model is kept
-            if metrics["score"] > best["score"] or math.isnan(metrics["score"]):
-                best = {"score": metrics["score"], "step": at, "metrics": metrics}
-                _atomic_save(ckpt, self.run_dir / BEST_FILE)
-            rec["best_step"] = best["step"]
-            log.write(rec)
-            return rec
+    def _start(self, resume: bool) -> RunState:
+        """The model at its start, or as ``train_state.pth`` left it when resuming; the metrics log to match."""
+        model = build_model(self.cfg, self.alike_weights).to(self.device)
+        state = RunState(model, make_optimizer(model, self.cfg))
+        path = self.run_dir / STATE_FILE
+        if resume and path.exists():
+            self._restore(state, path)
+        state.log = MetricsLog(self.run_dir / METRICS_FILE, state.step if state.resumed else None)
+        return state
 
-        set_train_mode(model, cfg.model.bn)
-        if not resumed:
-            t0 = time.perf_counter()
-            first = validate(0)
-            wall += time.perf_counter() - t0
-            self.save_state(model, optimizer, 0, best, wall)
-            if progress:
-                print(f"[val] step 0: {_short(first)}", file=sys.stderr, flush=True)
+    def _restore(self, state: RunState, path: Path) -> None:
+        saved = torch.load(path, map_location=self.device, weights_only=False)
+        if _comparable(saved["config"]) != _comparable(self.cfg.to_dict()):
+            raise ValueError(f"{path} was written by a different config")
+        state.model.load_state_dict(saved["model"])
+        state.optimizer.load_state_dict(saved["optimizer"])
+        state.step, state.wall, state.best = int(saved["step"]), float(saved["wall_seconds"]), saved["best"]
+        state.resumed = True
 
-        total_steps = cfg.schedule.steps
-        bar = None
+    def _validate_start(self, state: RunState, progress: bool) -> None:
+        """Validate the start (step 0), which counts in the wall time, and save the state."""
+        started = time.perf_counter()
+        rec = self._validate(state)
+        state.wall += time.perf_counter() - started
+        self.save_state(state.model, state.optimizer, state.step, state.best, state.wall)
         if progress:
-            from tqdm import tqdm
+            print(f"[val] step 0: {_short(rec)}", file=sys.stderr, flush=True)
 
-            bar = tqdm(total=total_steps, initial=step, desc=cfg.name, mininterval=1.0 if sys.stderr.isatty() else 60.0)
-        window: dict[str, list[float]] = defaultdict(list)
-        window_start = time.perf_counter()
-        stage = None
-        while step < total_steps:
-            t0 = time.perf_counter()
-            sched = schedule_at(step, cfg)
-            if sched["adapt_only"] != stage:
-                stage = sched["adapt_only"]
-                set_trainable(model, cfg, stage)
-            optimizer.zero_grad(set_to_none=True)
-            step_stats: dict[str, float] = defaultdict(float)
-            kinds = []
-            for t in range(cfg.schedule.triplets_per_step):
-                triplet = self.sample_triplet(step, t)
-                kinds.append(triplet.kind)
-                gen = step_generator(cfg.seed * 31 + t, step, self.device)
-                loss, st = triplet_loss(model, triplet, cfg, sched, gen, self.device)
-                if loss is not None and loss.requires_grad:
-                    loss.backward()
-                    step_stats["loss"] += float(loss.detach())
-                for k, val in st.items():
-                    step_stats[k] += val
-            if cfg.schedule.grad_clip is not None:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.schedule.grad_clip)
-            optimizer.step()
-            step += 1
-            n = cfg.schedule.triplets_per_step
-            for k in ("loss", "reward", "matches", "tp", "keypoints_per_image", "accepted"):
-                window[k].append(step_stats.get(k, 0.0) / n)
-            window["precision"].append(step_stats.get("tp", 0.0) / max(step_stats.get("matches", 0.0), 1e-9))
-            window["epipolar"].append(kinds.count("epipolar") / len(kinds))
-            if bar is not None:
-                bar.update(1)
-            if step % cfg.log_every == 0 or step == total_steps:
-                elapsed = time.perf_counter() - window_start
-                rec = {"type": "train", "step": step, **{k: float(np.mean(v)) for k, v in window.items()}}
-                rec.update(
-                    theta=sched["theta"],
-                    ramp=sched["ramp"],
-                    adapt_only=sched["adapt_only"],
-                    steps_per_second=len(window["loss"]) / max(elapsed, 1e-9),
-                    wall_seconds=wall,
-                )
-                log.write(rec)
-                if bar is not None:
-                    bar.set_postfix(
-                        loss=f"{rec['loss']:.3g}", reward=f"{rec['reward']:.3g}", prec=f"{rec['precision']:.2f}"
-                    )
-                window = defaultdict(list)
-                window_start = time.perf_counter()
-            if step % cfg.validation.every == 0 or step == total_steps:
-                rec = validate(step)
+    def _train_steps(self, state: RunState, progress: bool) -> None:
+        """Optimisation steps up to ``schedule.steps``, each followed by what is due: a ``train`` record every
+        ``log_every`` steps, a validation every ``validation.every`` and the state every ``checkpoint_every`` (all
+        three at the last step)."""
+        from tqdm import tqdm
+
+        cfg, total = self.cfg, self.cfg.schedule.steps
+        mininterval = 1.0 if sys.stderr.isatty() else 60.0
+        bar = tqdm(total=total, initial=state.step, desc=cfg.name, mininterval=mininterval, disable=not progress)
+        window = TrainWindow()
+        while state.step < total:
+            started = time.perf_counter()
+            sched = schedule_at(state.step, cfg)
+            self._enter_stage(state, sched["adapt_only"])
+            stats, kinds = self._optimisation_step(state, sched)
+            window.add(stats, kinds)
+            bar.update(1)
+            if _due(state.step, cfg.log_every, total):
+                self._log_train(state, window, sched, bar)
+            if _due(state.step, cfg.validation.every, total):
+                rec = self._validate(state)
                 if progress:
-                    print(f"\n[val] step {step}: {_short(rec)}", file=sys.stderr, flush=True)
-                window_start = time.perf_counter()
-            wall += time.perf_counter() - t0
-            if step % cfg.checkpoint_every == 0 or step == total_steps:
-                self.save_state(model, optimizer, step, best, wall)
-        if bar is not None:
-            bar.close()
+                    print(f"\n[val] step {state.step}: {_short(rec)}", file=sys.stderr, flush=True)
+                window.restart_clock()
+            state.wall += time.perf_counter() - started
+            if _due(state.step, cfg.checkpoint_every, total):
+                self.save_state(state.model, state.optimizer, state.step, state.best, state.wall)
+        bar.close()
+
+    def _enter_stage(self, state: RunState, adapt_only: bool) -> None:
+        """Set which parameters train when the stage (adaptation or everything) changes."""
+        if adapt_only != state.adapt_only:
+            state.adapt_only = adapt_only
+            set_trainable(state.model, self.cfg, adapt_only)
+
+    def _optimisation_step(self, state: RunState, sched: dict) -> tuple[dict[str, float], list[str]]:
+        """One Adam step on the summed loss of ``schedule.triplets_per_step`` triplets.
+
+        Returns:
+            the triplets' summed statistics (and ``loss``) and their kinds.
+        """
+        cfg = self.cfg
+        state.optimizer.zero_grad(set_to_none=True)
+        stats: dict[str, float] = defaultdict(float)
+        kinds = []
+        for t in range(cfg.schedule.triplets_per_step):
+            triplet = self.sample_triplet(state.step, t)
+            kinds.append(triplet.kind)
+            gen = step_generator(cfg.seed * 31 + t, state.step, self.device)
+            loss, st = triplet_loss(state.model, triplet, cfg, sched, gen, self.device)
+            if loss is not None and loss.requires_grad:
+                loss.backward()
+                stats["loss"] += float(loss.detach())
+            for k, val in st.items():
+                stats[k] += val
+        if cfg.schedule.grad_clip is not None:
+            torch.nn.utils.clip_grad_norm_(state.model.parameters(), cfg.schedule.grad_clip)
+        state.optimizer.step()
+        state.step += 1
+        return stats, kinds
+
+    @staticmethod
+    def _log_train(state: RunState, window: TrainWindow, sched: dict, bar) -> None:
+        """Write the window's ``train`` record and start a new window."""
+        rec = window.record(state.step, sched, state.wall)
+        state.log.write(rec)
+        bar.set_postfix(loss=f"{rec['loss']:.3g}", reward=f"{rec['reward']:.3g}", prec=f"{rec['precision']:.2f}")
+        window.reset()
+
+    def _validate(self, state: RunState) -> dict:
+        """Validate the model at the current step: write its checkpoint (and ``best.pth`` if it is the best so far)
+        and a ``val`` record."""
+        at = state.step
+        metrics = self.validator(state.model)
+        set_train_mode(state.model, self.cfg.model.bn)
+        ckpt = self.model_checkpoint(state.model, at, metrics, state.wall)
+        (self.run_dir / CHECKPOINT_DIR).mkdir(exist_ok=True)
+        _atomic_save(ckpt, self.run_dir / CHECKPOINT_DIR / f"step{at:06d}.pth")
+        # without any validation data (score NaN) there is nothing to select by: the latest model is kept
+        if metrics["score"] > state.best["score"] or math.isnan(metrics["score"]):
+            state.best = {"score": metrics["score"], "step": at, "metrics": metrics}
+            _atomic_save(ckpt, self.run_dir / BEST_FILE)
+        rec = {"type": "val", "step": at, **metrics, "wall_seconds": state.wall, "best_step": state.best["step"]}
+        state.log.write(rec)
+        return rec
+
+    def _write_run_info(self, state: RunState) -> None:
+        info = {"machine": _machine(), "device": str(self.device), "threads": torch.get_num_threads()}
         info.update(
-            steps=step, wall_seconds=wall, overall_steps_per_second=step / wall if wall > 0 else None, best=best
+            steps=state.step,
+            wall_seconds=state.wall,
+            overall_steps_per_second=state.step / state.wall if state.wall > 0 else None,
+            best=state.best,
         )
         _write_json(self.run_dir / "run_info.json", info)
-        return {"step": step, "best": best, "wall_seconds": wall}
+
+
+def _due(step: int, every: int, total: int) -> bool:
+    """Whether something done every ``every`` steps (and at the last step) is due after ``step`` steps."""
+    return step % every == 0 or step == total
 
 
 def _short(rec: dict) -> str:
@@ -488,9 +642,10 @@ def train(
     data_root_override: str | Path | None = None,
     resume: bool = True,
     progress: bool = True,
+    alike_weights: str | Path | None = None,
 ) -> dict:
     """Train (or resume) a run; see :class:`Trainer`."""
-    return Trainer(cfg, run_dir, data_root_override).run(resume=resume, progress=progress)
+    return Trainer(cfg, run_dir, data_root_override, alike_weights).run(resume=resume, progress=progress)
 
 
 # ----------------------------------------------------------------------------------------------------- export
@@ -503,6 +658,28 @@ def _read_jsonl(path: Path) -> list[dict]:
 def read_metrics(run_dir: str | Path) -> list[dict]:
     """The records of a run's ``metrics.jsonl``."""
     return _read_jsonl(Path(run_dir) / METRICS_FILE)
+
+
+def read_run_config(run_dir: Path) -> TrainConfig:
+    """The config of a run folder (its ``config.json``).
+
+    Raises:
+        ValueError: ``run_dir`` is not a training run folder.
+    """
+    cfg_path = run_dir / "config.json"
+    if not cfg_path.is_file():
+        raise ValueError(f"{run_dir} is not a training run folder (no config.json)")
+    from .config import from_dict
+
+    return from_dict(json.loads(cfg_path.read_text()))
+
+
+class StoredModel(NamedTuple):
+    """A model of a run folder, the step it was saved at and its validation metrics (``None`` if never validated)."""
+
+    model: GLFeat
+    step: int
+    metrics: dict | None
 
 
 def export_checkpoint(
@@ -524,51 +701,62 @@ def export_checkpoint(
         the metadata written (without the state dict).
     """
     run_dir = Path(run_dir)
-    cfg_path = run_dir / "config.json"
-    if not cfg_path.is_file():
-        raise ValueError(f"{run_dir} is not a training run folder (no config.json)")
-    from .config import from_dict
-
-    cfg = from_dict(json.loads(cfg_path.read_text()))
+    cfg = read_run_config(run_dir)
     curve = [r for r in read_metrics(run_dir) if r.get("type") == "val"]
-    if which in ("best", "revalidated") or which.startswith("step"):
-        if which == "best":
-            src = run_dir / BEST_FILE
-        elif which == "revalidated":
-            src = run_dir / REVALIDATED_FILE
-        elif which[4:].isdigit():
-            src = run_dir / CHECKPOINT_DIR / f"step{int(which[4:]):06d}.pth"
-        else:
-            raise ValueError(f"which must be 'best', 'revalidated', 'last' or 'step<N>', got {which!r}")
-        if not src.is_file():
-            raise ValueError(f"{src} does not exist (no validation at that step)")
-        model = GLFeat.from_pretrained(src, device="cpu")
-        ckpt = torch.load(src, map_location="cpu", weights_only=True)
-        step, metrics = int(ckpt["step"]), ckpt.get("validation")
-    elif which == "last":
+    stored = load_stored_model(run_dir, cfg, which, curve)
+    if score_temperature is None:
+        score_temperature = float((stored.metrics or {}).get("score_temperature", 1.0))
+    meta = export_metadata(run_dir, cfg, stored, score_temperature, curve)
+    save_export(calibrated(stored.model, score_temperature), name or cfg.name, meta, out)
+    return meta
+
+
+def load_stored_model(run_dir: Path, cfg: TrainConfig, which: str, curve: list[dict]) -> StoredModel:
+    """The model ``which`` names: ``best``, ``revalidated``, ``step<N>`` (a validated checkpoint) or ``last`` (the
+    training state, with its metrics from the validation ``curve`` if that step was validated).
+
+    Raises:
+        ValueError: ``which`` is none of these, or its file does not exist.
+    """
+    if which == "last":
         src = run_dir / STATE_FILE
         if not src.is_file():
             raise ValueError(f"{src} does not exist")
         state = torch.load(src, map_location="cpu", weights_only=False)
-        model = build_model(cfg)
+        model = build_architecture(cfg)
         model.load_state_dict(state["model"])
         step = int(state["step"])
-        metrics = next((r for r in reversed(curve) if r["step"] == step), None)
-    else:
-        raise ValueError(f"which must be 'best', 'revalidated', 'last' or 'step<N>', got {which!r}")
-    if score_temperature is None:
-        score_temperature = float((metrics or {}).get("score_temperature", 1.0))
-    model = calibrated(model, score_temperature)
+        return StoredModel(model, step, next((r for r in reversed(curve) if r["step"] == step), None))
+    src = _validated_checkpoint(run_dir, which)
+    if not src.is_file():
+        raise ValueError(f"{src} does not exist (no validation at that step)")
+    ckpt = torch.load(src, map_location="cpu", weights_only=True)
+    return StoredModel(GLFeat.from_pretrained(src, device="cpu"), int(ckpt["step"]), ckpt.get("validation"))
+
+
+def _validated_checkpoint(run_dir: Path, which: str) -> Path:
+    if which == "best":
+        return run_dir / BEST_FILE
+    if which == "revalidated":
+        return run_dir / REVALIDATED_FILE
+    if which.startswith("step") and which[4:].isdigit():
+        return run_dir / CHECKPOINT_DIR / f"step{int(which[4:]):06d}.pth"
+    raise ValueError(f"which must be 'best', 'revalidated', 'last' or 'step<N>', got {which!r}")
+
+
+def export_metadata(
+    run_dir: Path, cfg: TrainConfig, stored: StoredModel, score_temperature: float, curve: list[dict]
+) -> dict:
+    """The metadata of an exported checkpoint (see :func:`export_checkpoint`)."""
     manifest_path = run_dir / "manifest.json"
     info_path = run_dir / "run_info.json"
-    start_metrics = next((r for r in curve if r["step"] == 0), None)
     meta = {
-        "steps": step,
+        "steps": stored.step,
         "start": cfg.model.start,
         "score_temperature": score_temperature,
         "gem": cfg.model.gem,
-        "validation": metrics,
-        "validation_start": start_metrics,
+        "validation": stored.metrics,
+        "validation_start": next((r for r in curve if r["step"] == 0), None),
         "validation_curve": [
             {k: r.get(k) for k in ("step", "score", "hom_mma3", "hom_mha3", "hom_rep", "hom_ms", "pose_auc10")}
             for r in curve
@@ -587,48 +775,45 @@ def export_checkpoint(
             "ALIKE-N (Zhao et al., IEEE TMM 2022; github Shiaoming/ALIKE, models/alike-n.pth), BSD 3-Clause licence: "
             "the encoder and fusion layers were initialised from it"
         )
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    model.eval()
-    torch.save(model.checkpoint(name or cfg.name, **meta), out)
     return meta
 
 
+def save_export(model: GLFeat, name: str, meta: dict, out: str | Path) -> None:
+    """``model`` in eval mode as a GLFeat checkpoint named ``name`` with ``meta``, at ``out``."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    model.eval()
+    torch.save(model.checkpoint(name, **meta), out)
+
+
+# ------------------------------------------------------------------------------------------------- revalidate
 def revalidate(
     run_dir: str | Path,
     temperatures: tuple[float, ...] | list[float] = (1.0,),
     data_root_override: str | Path | None = None,
     progress: bool = True,
+    alike_weights: str | Path | None = None,
 ) -> dict:
     """Validate every stored model of a run again (step 0 rebuilt from the config, ``best.pth``, every
     ``checkpoints/step*.pth``) at each score temperature, and keep the best (step, temperature) pair.
 
     Writes ``revalidation.jsonl`` (one record per model and temperature) and ``best_revalidated.pth`` (the model's
     trained weights; its ``validation`` holds the winning ``score_temperature``, which export applies).
+    ``alike_weights`` is only read when step 0 of an ``alike-n`` run has no stored checkpoint.
 
     Returns:
         ``{"best": {"step", "score_temperature", "metrics"}, "records": [...]}``.
     """
     run_dir = Path(run_dir)
-    cfg_path = run_dir / "config.json"
-    if not cfg_path.is_file():
-        raise ValueError(f"{run_dir} is not a training run folder (no config.json)")
+    cfg = read_run_config(run_dir)
     if not temperatures or any(t <= 0 for t in temperatures):
         raise ValueError(f"temperatures must be positive numbers, got {temperatures!r}")
-    from .config import from_dict
-
-    cfg = from_dict(json.loads(cfg_path.read_text()))
-    trainer = Trainer(cfg, run_dir, data_root_override)
-    candidates: dict[int, Path | None] = {0: None}
-    for path in [run_dir / BEST_FILE, *sorted((run_dir / CHECKPOINT_DIR).glob("step*.pth"))]:
-        if path.is_file():
-            candidates[int(torch.load(path, map_location="cpu", weights_only=True)["step"])] = path
+    trainer = Trainer(cfg, run_dir, data_root_override, alike_weights)
     records, best = [], {"score": -math.inf}
     log_path = run_dir / REVALIDATION_FILE
     log_path.write_text("")
-    for step in sorted(candidates):
-        path = candidates[step]
-        model = build_model(cfg) if path is None else GLFeat.from_pretrained(path, device="cpu")
+    for step, path in sorted(_stored_models(run_dir).items()):
+        model = build_model(cfg, alike_weights) if path is None else GLFeat.from_pretrained(path, device="cpu")
         model = model.to(trainer.device).eval()
         for t in temperatures:
             metrics = trainer.validator(model, score_temperature=t)
@@ -643,3 +828,13 @@ def revalidate(
                 ckpt = trainer.model_checkpoint(model, step, metrics, wall=math.nan)
                 _atomic_save(ckpt, run_dir / REVALIDATED_FILE)
     return {"best": best, "records": records}
+
+
+def _stored_models(run_dir: Path) -> dict[int, Path | None]:
+    """Step -> checkpoint of every stored model of a run (``best.pth``, ``checkpoints/step*.pth``); step 0 maps to
+    ``None`` (rebuilt from the config) unless a checkpoint of it is stored."""
+    stored: dict[int, Path | None] = {0: None}
+    for path in [run_dir / BEST_FILE, *sorted((run_dir / CHECKPOINT_DIR).glob("step*.pth"))]:
+        if path.is_file():
+            stored[int(torch.load(path, map_location="cpu", weights_only=True)["step"])] = path
+    return stored

@@ -22,7 +22,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from glfeat.data import data_root, weights_root
+from tests.data_paths import data_root, weights_root
 
 ROOT = Path(__file__).resolve().parents[2]
 #: Every bounded wait here gives up after this long: a hang fails instead of blocking CI.

@@ -84,7 +84,7 @@ def test_path_bytes_and_array_give_the_same_features(client, photo, tmp_path):
 
 
 def test_zero_keypoints_is_a_normal_answer(client, photo):
-    f = client.extract(photo, max_keypoints=0)
+    f = client.extract(photo, detection_threshold=1.0)  # no score exceeds 1
     assert f.keypoints.shape == (0, 2) and f.descriptors.shape == (0, 128) and f.scores.shape == (0,)
 
 

@@ -278,12 +278,12 @@ def test_metrics_exposition(client, image):
 
 
 def _alike_weights():
-    from glfeat.data import data_root, weights_root
+    from tests.data_paths import data_root, weights_root
 
     path = weights_root() / "alike-n" / "alike-n.pth"
     seq = data_root() / "homography" / "v_boat"
     if not path.is_file() or not (seq / "1.png").is_file():
-        pytest.skip("needs ../shared/weights/alike-n/alike-n.pth and ../shared/data/homography/v_boat")
+        pytest.skip("needs alike-n/alike-n.pth and homography/v_boat (set GLFEAT_SHARED_WEIGHTS / GLFEAT_DATA)")
     return path, seq
 
 

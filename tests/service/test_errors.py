@@ -305,7 +305,12 @@ def test_no_silent_random_weights(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(tmp_path), "GLFEAT_WEIGHTS": "default"}
     env.pop("GLFEAT_ALLOW_RANDOM_WEIGHTS", None)
     done = subprocess.run(
-        [sys.executable, "-m", "glfeat_service", "--port", "0"], env=env, capture_output=True, text=True, timeout=120
+        [sys.executable, "-m", "glfeat_service", "--port", "0"],
+        cwd=tmp_path,  # not the checkout, whose glfeat/ (with weights) would come first on sys.path
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert done.returncode == 2, done.stderr
     assert "GLFEAT_ALLOW_RANDOM_WEIGHTS" in done.stderr and "GLFEAT_WEIGHTS" in done.stderr
