@@ -180,6 +180,21 @@ class Runtime:
     def _predict(self, items: list[pipeline.Prepared]):
         return pipeline.predict(self.model, items, self.inference_workers, self.network_batch_size)
 
+    async def extract_all(
+        self, images: list[tuple[bytes, str | None]], config: ExtractConfig, deadline: float, label: str
+    ) -> list[tuple[glfeat.Features, dict[str, float]]]:
+        """Several images at once (batched with each other and with other requests), results in order. The first
+        failure is raised, its message prefixed by ``label.format(index)``."""
+        outcomes = await asyncio.gather(
+            *(self.extract(data, ctype, config, deadline) for data, ctype in images), return_exceptions=True
+        )
+        for i, outcome in enumerate(outcomes):
+            if isinstance(outcome, BaseException):
+                if hasattr(outcome, "detail"):
+                    outcome.detail = f"{label.format(i)}: {outcome.detail}"
+                raise outcome
+        return outcomes
+
     async def extract(
         self, data: bytes, content_type: str | None, config: ExtractConfig, deadline: float
     ) -> tuple[glfeat.Features, dict[str, float]]:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import time
 
 from fastapi import APIRouter, Depends, Request, Response
@@ -127,19 +126,11 @@ async def extract_batch(
     if not images:
         raise bad_parameter("images", "the batch holds no image", "body")
     with runtime.batcher.admit(len(images)):
-        outcomes = await asyncio.gather(
-            *(runtime.extract(data, ctype, config, until) for data, ctype in images), return_exceptions=True
-        )
-        for i, outcome in enumerate(outcomes):
-            if isinstance(outcome, BaseException):
-                if hasattr(outcome, "detail"):
-                    outcome.detail = f"image {i}: {outcome.detail}"
-                raise outcome
+        outcomes = await runtime.extract_all(images, config, until, label="image {}")
         total_ms = (time.monotonic() - start) * 1e3
+        dtype = descriptor_dtype(options)
         results = [
-            pipeline.to_result(
-                features, descriptor_dtype(options), runtime.model_info, {**timings, "total_ms": total_ms}
-            )
+            pipeline.to_result(features, dtype, runtime.model_info, {**timings, "total_ms": total_ms})
             for features, timings in outcomes
         ]
         body = await runtime.in_pool(wire.encode_batch, results, fmt, deadline=until)

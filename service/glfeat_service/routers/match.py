@@ -3,7 +3,6 @@ optional ratio test and similarity floor, optional RANSAC verification (``glfeat
 
 from __future__ import annotations
 
-import asyncio
 import time
 
 import numpy as np
@@ -85,15 +84,7 @@ async def _extract_pair(request: Request, runtime: Runtime, options: ExtractOpti
             if missing:
                 raise bad_parameter(missing[0], f"multipart body lacks the file field(s) {missing}", "body")
             parts = [await read_upload(form[f], f) for f in ("image0", "image1")]
-        outcomes = await asyncio.gather(
-            *(runtime.extract(data, ctype, config, until) for data, ctype in parts), return_exceptions=True
-        )
-    for i, outcome in enumerate(outcomes):
-        if isinstance(outcome, BaseException):
-            if hasattr(outcome, "detail"):
-                outcome.detail = f"image{i}: {outcome.detail}"
-            raise outcome
-    (feat0, t0), (feat1, t1) = outcomes
+        (feat0, t0), (feat1, t1) = await runtime.extract_all(parts, config, until, label="image{}")
     sets = [
         wire.ExtractResult(f.keypoints, f.scores, f.descriptors, tuple(f.image_size), {}, {}) for f in (feat0, feat1)
     ]
