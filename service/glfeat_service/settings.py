@@ -68,6 +68,25 @@ class Settings(BaseSettings):
     max_keypoints_limit: int = Field(20_000, ge=1, description="largest max_keypoints a request may ask for")
     max_match_features: int = Field(10_000, ge=1, description="most keypoints per feature set sent to /match")
 
+    # --- access
+    api_keys_file: str | None = Field(
+        None, description="file of API keys, one '<key-id> <sha256-hex of the token>' per line (reloaded on change)"
+    )
+    allow_unauthenticated: bool = Field(
+        False, description="serve without API keys on an address other than loopback (anyone who can reach it)"
+    )
+    metrics_public: bool = Field(False, description="/metrics without an API key (when keys are configured)")
+    docs_public: bool = Field(False, description="/docs, /redoc and /openapi.json without an API key")
+    rate_limit: str | None = Field(
+        None,
+        description="images per API key, in the limits library's notation, e.g. '600/minute;50/second' "
+        "(a sustained rate and a burst); none: no quota",
+    )
+    cors_origins: str = Field(
+        "", description="comma-separated origins allowed to call from a browser (empty: no CORS headers at all)"
+    )
+    log_format: Literal["text", "json"] = Field("text", description="log lines as text, or one JSON object each")
+
     @model_validator(mode="after")
     def _check(self) -> Settings:
         if self.precision == "float16" and self.device is not None and not self.device.startswith("cuda"):
