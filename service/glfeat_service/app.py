@@ -18,12 +18,14 @@ import asyncio
 import contextlib
 import logging
 
+from asgi_correlation_id import CorrelationIdMiddleware
 from fastapi import FastAPI
+from starlette.middleware.cors import CORSMiddleware
 
 import glfeat
 from glfeat_contract import wire
 
-from . import errors
+from . import errors, logs
 from .metrics import MetricsMiddleware
 from .routers import extract, health, match
 from .runtime import Runtime, StartupError
@@ -76,4 +78,21 @@ def create_app(settings: Settings | None = None, model: glfeat.GLFeat | None = N
     # outermost first: metrics see every answer, including the body limit's 413
     app.add_middleware(errors.BodyLimitMiddleware, max_bytes=settings.max_bytes)
     app.add_middleware(MetricsMiddleware, metrics=app.state.runtime.metrics)
+    # outermost: CORS answers preflights before access checks, and every response (errors, preflights) has its id
+    if settings.cors_origin_list:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origin_list,
+            allow_methods=["GET", "POST"],
+            allow_headers=["Authorization", "Content-Type", "Accept", logs.HEADER],
+            expose_headers=[logs.HEADER, "Retry-After", "X-GLFeat-Wire-Version"],
+            max_age=600,
+        )
+    app.add_middleware(
+        CorrelationIdMiddleware,
+        header_name=logs.HEADER,
+        generator=logs.new_request_id,
+        validator=logs.valid_request_id,
+        transformer=None,
+    )
     return app

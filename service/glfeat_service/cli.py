@@ -12,6 +12,7 @@ import types
 import typing
 from typing import Any, Literal
 
+from . import logs
 from .settings import Settings
 
 
@@ -59,7 +60,7 @@ def serve(settings: Settings) -> int:
     from .app import create_app
     from .runtime import StartupError, load_model
 
-    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logs.configure(settings.log_level, settings.log_format)
     if settings.retain_freed_memory and retain_freed_memory():
         logging.getLogger("glfeat.service").info("malloc keeps freed memory (glfeat.allocator)")
     try:
@@ -73,6 +74,8 @@ def serve(settings: Settings) -> int:
         host=settings.host,
         port=settings.port,
         log_level=settings.log_level,
+        log_config=None,  # uvicorn's loggers go through the root handler of logs.configure (request ids, JSON)
+        access_log=False,  # the service writes its own access line per request, with its request id and key id
         lifespan="on",
         timeout_graceful_shutdown=int(settings.request_timeout_s) + 5,
     )

@@ -23,6 +23,7 @@ from glfeat_contract.wire import MalformedBody, WireError
 
 from .batcher import DeadlineExceeded, NotRunning, Overloaded
 from .decode import ImageError
+from .logs import current_request_id
 
 log = logging.getLogger("glfeat.service")
 
@@ -47,8 +48,10 @@ def bad_parameter(name: str, message: str, location: str = "query") -> RequestVa
     return RequestValidationError([{"type": "value_error", "loc": (location, name), "msg": message, "input": None}])
 
 
-def error_response(status: int, detail: str, headers: dict[str, str] | None = None) -> JSONResponse:
-    return JSONResponse({"detail": detail, "status": status}, status_code=status, headers=headers)
+def error_response(status: int, detail, headers: dict[str, str] | None = None) -> JSONResponse:
+    """The documented error body: ``{"detail", "status", "request_id"}``."""
+    body = {"detail": detail, "status": status, "request_id": current_request_id()}
+    return JSONResponse(body, status_code=status, headers=headers)
 
 
 def install(app: FastAPI) -> None:
@@ -85,7 +88,7 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError):
         errors = [{k: v for k, v in e.items() if k in ("type", "loc", "msg")} for e in exc.errors()]
-        return JSONResponse({"detail": errors, "status": 422}, status_code=422)
+        return error_response(422, errors)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(_: Request, exc: StarletteHTTPException):

@@ -5,6 +5,7 @@ steps every request goes through (decode and prepare in the worker pool, batch a
 from __future__ import annotations
 
 import asyncio
+import contextvars
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -153,7 +154,9 @@ class Runtime:
         loop = asyncio.get_running_loop()
         try:
             return await asyncio.wait_for(
-                loop.run_in_executor(self.pool, fn, *args), timeout=max(deadline - time.monotonic(), 0.0)
+                # the request's context (its request id for log lines) goes with the work into the pool
+                loop.run_in_executor(self.pool, contextvars.copy_context().run, fn, *args),
+                timeout=max(deadline - time.monotonic(), 0.0),
             )
         except TimeoutError:
             raise DeadlineExceeded("the request deadline passed while decoding or encoding") from None

@@ -94,5 +94,9 @@ class Settings(BaseSettings):
         return self
 
     @property
+    def cors_origin_list(self) -> list[str]:
+        return [o.strip() for o in self.cors_origins.split(",") if o.strip()]
+
+    @property
     def max_delay_s(self) -> float:
         return self.max_delay_ms / 1000.0
