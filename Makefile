@@ -1,10 +1,18 @@
-# Two commands on a fresh machine:  `make serve` (the service, CPU, bundled weights)  and  `make test`.
-# Each creates the virtual environment it needs in .venv on first use.
+# Two commands on a fresh machine:  `make serve` (the service, CPU, shipped weights)  and  `make test`.
+# Each creates the virtual environment it needs in .venv on first use (`make install` does only that).
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
-# The CPU build of torch; a plain `torch` requirement would pull a multi-GB CUDA build. GPU images: docker/.
-TORCH  ?= torch==2.13.0
+# torch is installed first, on its own: TORCH is the requirement, TORCH_INDEX_URL the index it is taken from.
+# Empty TORCH_INDEX_URL = pip's configured indexes. On a stock PyPI, Linux x86_64 resolves `torch` to the CUDA build
+# (several GB of CUDA libraries); for the CPU build use  make TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+# (after `make clean` if .venv exists). GPU images: docker/.
+TORCH           ?= torch==2.13.0
+TORCH_INDEX_URL ?=
+# Where tests and benchmarks read the real data and the third-party reference weights (the library itself never
+# guesses a data path); a value already in the environment wins.
+export GLFEAT_DATA           ?= $(abspath ../shared/data)
+export GLFEAT_SHARED_WEIGHTS ?= $(abspath ../shared/weights)
 STAMP  := $(VENV)/.installed
 
 .PHONY: install serve test lint format bench clean
@@ -12,7 +20,7 @@ STAMP  := $(VENV)/.installed
 $(STAMP): pyproject.toml contract/pyproject.toml service/pyproject.toml clients/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q "$(TORCH)"
+	$(BIN)/python -m pip install -q $(if $(TORCH_INDEX_URL),--index-url "$(TORCH_INDEX_URL)") "$(TORCH)"
 	$(BIN)/python -m pip install -q -e contract/ -e ".[test]" -e service/ -e "clients/[sfm]"
 	touch $(STAMP)
 
@@ -21,6 +29,8 @@ install: $(STAMP)
 serve: $(STAMP)
 	$(BIN)/glfeat serve $(ARGS)
 
+# ARGS goes to pytest after the configured addopts (-m 'not slow'), so  make test ARGS="-m slow"  selects the slow
+# tests and  make test ARGS="tests/test_docs.py -x"  narrows the run.
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
@@ -31,7 +41,7 @@ lint: $(STAMP)
 	$(BIN)/ruff format .
 
 bench: $(STAMP)
-	$(BIN)/python bench/extract_speed.py
+	$(BIN)/python bench/extract_speed.py $(ARGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache *.egg-info

@@ -22,7 +22,7 @@ def _extract(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     model = GLFeat.from_pretrained(args.weights, device=args.device)
     config = preset(args.preset)
-    options = {"max_keypoints": args.max_keypoints}
+    options = {} if args.max_keypoints is None else {"max_keypoints": args.max_keypoints}
     if args.resize:
         options["resize"] = args.resize
     for path in args.images:
@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     ex = sub.add_parser("extract", help="keypoints and descriptors of images (JSON summary per image, optional .npz)")
     ex.add_argument("images", nargs="+", type=Path)
     ex.add_argument("--out", help="an .npz file (one image) or a folder")
-    ex.add_argument("--max-keypoints", type=int, default=5000, help="0 keeps every NMS peak")
+    ex.add_argument("--max-keypoints", type=int, help="at most this many, best first (default: the preset's); 0: all")
     ex.add_argument("--preset", default="glfeat-n5000", choices=sorted(PRESETS))
     ex.add_argument("--resize", type=int, help="long edge in pixels before the network")
     for p in (ex, sub.add_parser("info", help="the loaded model")):

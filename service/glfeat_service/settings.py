@@ -24,7 +24,9 @@ class Settings(BaseSettings):
     # --- model
     weights: str = Field("default", description="shipped weights name or path of a checkpoint")
     allow_random_weights: bool = Field(
-        False, description="serve a randomly initialised model when the default weights are not shipped (dev/tests)"
+        False,
+        description="serve a randomly initialised model when the default weights are missing from the installed "
+        "library (development builds only)",
     )
     device: str | None = Field(None, description="cpu, cuda or cuda:N (default: cuda when available)")
     precision: Literal["float32", "float16", "bfloat16"] = "float32"
