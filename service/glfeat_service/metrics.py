@@ -6,6 +6,7 @@ throughput in images per second.
 
 from __future__ import annotations
 
+import logging
 import time
 
 import torch
@@ -36,6 +37,9 @@ ENDPOINTS = (
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
 BATCH_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 128, 256)
 KEYPOINT_BUCKETS = (0, 10, 100, 250, 500, 1000, 2000, 4000, 8000, 16000, 32000)
+
+#: One line per request: method, path, status, key id (``-``: none), duration.
+access_log = logging.getLogger("glfeat.service.access")
 
 
 class Metrics:
@@ -75,6 +79,13 @@ class Metrics:
         self.device_memory = Gauge(
             "glfeat_device_memory_bytes", "Accelerator memory held by torch", ["kind"], registry=r
         )
+        self.requests_by_key = Counter(
+            "glfeat_requests_by_key", "HTTP requests answered, by API key id ('-': none)", ["key_id", "status"],
+            registry=r,
+        )  # fmt: skip
+        self.quota_rejections = Counter(
+            "glfeat_quota_rejections", "Requests refused by an API key's image quota", ["key_id"], registry=r
+        )
 
     def bind(self, batcher, device: torch.device) -> None:
         """Read live values from the batcher (and the CUDA allocator) at scrape time."""
@@ -93,17 +104,20 @@ class Metrics:
         for wait in queue_waits_s:
             self.queue_wait.observe(wait)
 
-    def observe_request(self, path: str, status: int, seconds: float) -> None:
+    def observe_request(self, path: str, status: int, seconds: float, key_id: str = "-") -> None:
         endpoint = path if path in ENDPOINTS else "other"
         self.requests.labels(endpoint, str(status)).inc()
         self.request_duration.labels(endpoint).observe(seconds)
+        self.requests_by_key.labels(key_id, str(status)).inc()
 
     def render(self) -> bytes:
         return generate_latest(self.registry)
 
 
 class MetricsMiddleware:
-    """Pure ASGI middleware: counts every HTTP response by endpoint and status, and times it."""
+    """Pure ASGI middleware: counts every HTTP response by endpoint, status and API key id, times it, and writes its
+    access log line (the key id is the one :class:`~glfeat_service.auth.AccessMiddleware` put in the scope's state).
+    """
 
     def __init__(self, app, metrics: Metrics) -> None:
         self.app = app
@@ -125,4 +139,8 @@ class MetricsMiddleware:
         try:
             await self.app(scope, receive, send_wrapper)
         finally:
-            self.metrics.observe_request(scope.get("path", ""), status, time.perf_counter() - start)
+            seconds = time.perf_counter() - start
+            path = scope.get("path", "")
+            key_id = scope.get("state", {}).get("key_id", "-")
+            self.metrics.observe_request(path, status, seconds, key_id)
+            access_log.info("%s %s %d key=%s %.1fms", scope.get("method", "-"), path, status, key_id, seconds * 1e3)

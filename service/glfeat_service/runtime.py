@@ -19,9 +19,11 @@ from glfeat.config import ExtractConfig
 from glfeat_contract import wire
 
 from . import pipeline
+from .auth import KeyStore
 from .batcher import Batcher, DeadlineExceeded
 from .decode import ImageError, Limits, decode_image
 from .metrics import Metrics
+from .quota import Quota
 from .settings import Settings
 
 log = logging.getLogger("glfeat.service")
@@ -59,6 +61,9 @@ class Runtime:
         self.settings = settings
         self.model = model
         self.metrics = Metrics()
+        # API keys (None: every path open) and image quotas; a bad keys file or rate limit raises here
+        self.keys = KeyStore(settings.api_keys_file) if settings.api_keys_file else None
+        self.quota = Quota(settings.rate_limit, self.metrics)
         self.limits = Limits(settings.max_bytes, settings.max_pixels, settings.max_side)
         self.pool: ThreadPoolExecutor | None = None
         self.batcher: Batcher | None = None
@@ -126,8 +131,8 @@ class Runtime:
             self.state = "ready"
             self.metrics.ready.set(1)
             log.info("ready: %s on %s (%s)", self.model_info["weights"], self.model.device, self.settings.precision)
-        except Exception as exc:
-            self.state = f"failed: warm-up raised {type(exc).__name__}: {exc}"
+        except Exception:
+            self.state = "failed: the warm-up pass raised an error (see the service log)"
             log.exception("warm-up failed; /readyz stays 503")
 
     def shutdown(self) -> None:
