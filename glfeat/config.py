@@ -85,6 +85,8 @@ class ExtractConfig(_OptionFields):
     def __post_init__(self) -> None:
         if self.max_keypoints is None:
             raise ValueError("max_keypoints must be an int >= 0; 0 keeps every NMS peak")
+        if isinstance(self.scales, str | bytes):  # text is for query strings and flags, not the library
+            raise ValueError(f"scales must be a sequence of numbers such as (1.0, 0.71), got {self.scales!r}")
         try:
             check_all(self, skip_none=False)
         except OptionError as err:

@@ -93,8 +93,8 @@ def decode_array(obj: Any, name: str = "array") -> np.ndarray:
     if isinstance(data, list):
         try:
             a = np.asarray(data, dtype=dtype)
-        except (TypeError, ValueError, OverflowError) as exc:
-            raise WireError(f"{name}.data is not a nested list of {code} numbers: {exc}") from None
+        except (TypeError, ValueError, OverflowError):
+            raise WireError(f"{name}.data is not a nested list of {code} numbers of shape {list(shape)}") from None
         if a.size != count or (a.size and a.shape != tuple(shape)):
             raise WireError(f"{name}.data has shape {list(a.shape)}, the map says {list(shape)}")
         return a.reshape(shape)
@@ -124,8 +124,10 @@ def loads(body: bytes, fmt: str = MSGPACK) -> Any:
             return json.loads(body, parse_constant=_reject_constant)
     except MalformedBody:
         raise
-    except Exception as exc:  # msgpack raises several unrelated types for bad input
-        raise MalformedBody(f"body is not valid {fmt}: {type(exc).__name__}: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise MalformedBody(f"body is not valid JSON: {exc.msg} at line {exc.lineno}, column {exc.colno}") from None
+    except Exception:  # msgpack raises several unrelated types for bad input; their text names internals
+        raise MalformedBody(f"body is not valid {fmt}") from None
     raise WireError(f"format must be one of {FORMATS}, got {fmt!r}")
 
 
@@ -217,9 +219,9 @@ def _size(value: Any, name: str) -> tuple[int, int]:
     if (
         not isinstance(value, list | tuple)
         or len(value) != 2
-        or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in value)
+        or not all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 2**32 for v in value)
     ):
-        raise WireError(f"{name} must be [width, height] as two non-negative ints, got {value!r}")
+        raise WireError(f"{name} must be [width, height] as two ints in [0, 2**32), got {value!r}")
     return int(value[0]), int(value[1])
 
 

@@ -25,7 +25,8 @@ from starlette.middleware.cors import CORSMiddleware
 import glfeat
 from glfeat_contract import wire
 
-from . import errors, logs
+from . import auth, docs, errors, logs
+from .framing import FramingMiddleware
 from .metrics import MetricsMiddleware
 from .routers import extract, health, match
 from .runtime import Runtime, StartupError
@@ -69,14 +70,22 @@ def create_app(settings: Settings | None = None, model: glfeat.GLFeat | None = N
             f"msgpack (wire format v{wire.WIRE_VERSION}, see service/README.md) unless `Accept: application/json`."
         ),
         lifespan=lifespan,
+        docs_url=None,  # docs.install: Swagger UI and ReDoc from local assets
+        redoc_url=None,
     )
     app.state.runtime = Runtime(settings, model)
     errors.install(app)
+    # innermost middleware: API keys (401) before any body is read; sets the request's key id
+    app.add_middleware(auth.AccessMiddleware, store=app.state.runtime.keys, settings=settings)
+    if app.state.runtime.keys is not None:
+        auth.add_openapi_security(app, settings)
     app.include_router(health.router)
     app.include_router(extract.router)
     app.include_router(match.router)
+    docs.install(app)
     # outermost first: metrics see every answer, including the body limit's 413
     app.add_middleware(errors.BodyLimitMiddleware, max_bytes=settings.max_bytes)
+    app.add_middleware(FramingMiddleware)  # ambiguous framing is a 400 before any Content-Length is trusted
     app.add_middleware(MetricsMiddleware, metrics=app.state.runtime.metrics)
     # outermost: CORS answers preflights before access checks, and every response (errors, preflights) has its id
     if settings.cors_origin_list:

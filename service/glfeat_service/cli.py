@@ -58,17 +58,27 @@ def serve(settings: Settings) -> int:
     from glfeat.allocator import retain_freed_memory
 
     from .app import create_app
+    from .auth import AccessConfigError, check_startup, is_loopback
+    from .framing import H11Protocol
+    from .quota import parse_rate_limit
     from .runtime import StartupError, load_model
 
     logs.configure(settings.log_level, settings.log_format)
     if settings.retain_freed_memory and retain_freed_memory():
         logging.getLogger("glfeat.service").info("malloc keeps freed memory (glfeat.allocator)")
     try:
+        check_startup(settings)  # keys file, open access off loopback, rate limit: before the model loads
+        parse_rate_limit(settings.rate_limit)
         model = load_model(settings)  # fail here, before binding the port, with a clear message
-    except StartupError as err:
+        app = create_app(settings, model=model)
+    except (StartupError, AccessConfigError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    app = create_app(settings, model=model)
+    if not settings.api_keys_file and not is_loopback(settings.host):
+        logging.getLogger("glfeat.service").warning(
+            "serving WITHOUT API keys on %s (--allow-unauthenticated): anyone who can reach it can use it",
+            settings.host,
+        )
     config = uvicorn.Config(
         app,
         host=settings.host,
@@ -78,6 +88,9 @@ def serve(settings: Settings) -> int:
         access_log=False,  # the service writes its own access line per request, with its request id and key id
         lifespan="on",
         timeout_graceful_shutdown=int(settings.request_timeout_s) + 5,
+        http=H11Protocol,  # h11, answering requests it cannot parse with the JSON error body
+        server_header=False,
+        headers=[("Server", "glfeat")],  # no server name or version
     )
     server = uvicorn.Server(config)
     server.run()

@@ -104,10 +104,10 @@ def read_header(data: bytes, limits: Limits) -> tuple[str, int, int]:
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # our own limits decide below
             with Image.open(io.BytesIO(data), formats=[SUPPORTED[kind]]) as img:
                 width, height = img.size
-    except Image.DecompressionBombError as exc:
-        raise ImageError(413, f"image refused as a decompression bomb: {exc}") from None
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError, EOFError) as exc:
-        raise ImageError(400, f"cannot decode the {kind} header: {exc}") from None
+    except Image.DecompressionBombError:
+        raise ImageError(413, "image refused as a decompression bomb: its header claims too many pixels") from None
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError, EOFError):  # their text names internals
+        raise ImageError(400, f"cannot decode the {kind} header: corrupt, truncated or unsupported") from None
     if width <= 0 or height <= 0:
         raise ImageError(400, f"empty image: {width} x {height} pixels")
     if max(width, height) > limits.max_side:

@@ -164,31 +164,3 @@ async def read_single_image(request: Request, runtime: Runtime, field: str = "im
             return await read_upload(form[field], field)
     check_declared_type(content_type)
     return await request.body(), content_type
-
-
-#: The request bodies /extract accepts, for the OpenAPI document.
-IMAGE_TYPES = ("image/jpeg", "image/png", "image/webp", "image/tiff", "image/bmp")
-
-
-def image_body_openapi(fields: tuple[str, ...] = ("image",), raw: bool = True) -> dict:
-    """``openapi_extra`` for an endpoint that reads images itself (raw body and/or multipart)."""
-    binary = {"type": "string", "format": "binary"}
-    content: dict = {}
-    if raw:
-        content.update({t: {"schema": binary} for t in IMAGE_TYPES})
-    content[MULTIPART] = {
-        "schema": {"type": "object", "properties": {f: binary for f in fields}, "required": list(fields)}
-    }
-    return {"requestBody": {"required": True, "content": content}}
-
-
-def binary_responses(description: str) -> dict:
-    return {
-        200: {
-            "description": description,
-            "content": {
-                wire.MSGPACK: {"schema": {"type": "string", "format": "binary"}},
-                wire.JSON: {"schema": {"type": "object"}},
-            },
-        }
-    }

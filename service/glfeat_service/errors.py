@@ -1,11 +1,14 @@
-"""Error types and their HTTP answers. Every error body is JSON: ``{"detail": "...", "status": <code>}``.
+"""Error types and their HTTP answers. Every error body is JSON: ``{"detail": "...", "status": <code>, "request_id"}``
+(``openapi.Error``); no body names an exception class, an object, an address or a path.
 
 | condition | status |
 | --- | --- |
-| undecodable image or body (not msgpack / JSON), empty body | 400 |
+| undecodable image or body (not msgpack / JSON), empty body, ambiguous framing, body cut off | 400 |
+| missing or unknown API key (a keys file is set) | 401 |
 | request body, image bytes or pixels over a limit (decompression bombs from the header) | 413 |
 | unsupported content type or image format | 415 |
 | bad or unknown parameter, malformed feature set | 422 |
+| the API key's image quota is spent (``Retry-After``) | 429 |
 | not ready yet, shutting down, or too many images in flight (``Retry-After``) | 503 |
 | request deadline passed | 504 |
 """
@@ -18,6 +21,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 from glfeat_contract.wire import MalformedBody, WireError
 
@@ -89,6 +93,14 @@ def install(app: FastAPI) -> None:
     async def _validation(_: Request, exc: RequestValidationError):
         errors = [{k: v for k, v in e.items() if k in ("type", "loc", "msg")} for e in exc.errors()]
         return error_response(422, errors)
+
+    @app.exception_handler(ClientDisconnect)
+    async def _disconnected(_: Request, exc: ClientDisconnect):  # nobody reads this answer; it is counted as a 400
+        return error_response(400, "the connection closed before the request body was complete")
+
+    @app.exception_handler(Exception)
+    async def _internal(_: Request, exc: Exception):  # a fault of the service: its traceback goes to the log only
+        return error_response(500, "internal server error")
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(_: Request, exc: StarletteHTTPException):

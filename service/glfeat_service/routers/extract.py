@@ -8,7 +8,7 @@ from fastapi import APIRouter, Depends, Request, Response
 
 from glfeat_contract import wire
 
-from .. import pipeline
+from .. import openapi, pipeline
 from ..deps import (
     EXTRACT_PARAMS,
     MULTIPART,
@@ -16,10 +16,8 @@ from ..deps import (
     ExtractQuery,
     ReadyRuntime,
     ResponseFormat,
-    binary_responses,
     descriptor_dtype,
     extract_config,
-    image_body_openapi,
     only_query,
     read_single_image,
     read_upload,
@@ -39,8 +37,11 @@ def _respond(body: bytes, fmt: str) -> Response:
 @router.post(
     "/extract",
     summary="Keypoints and descriptors of one image",
-    openapi_extra=image_body_openapi(),
-    responses=binary_responses("extract result (wire format: keypoints, scores, descriptors, image_size, ...)"),
+    openapi_extra=openapi.EXTRACT_BODY,
+    responses=openapi.responses(
+        *openapi.IMAGE_ERRORS,
+        ok=openapi.binary_ok("extract result (wire format: keypoints, scores, descriptors, image_size, ...)"),
+    ),
     dependencies=[Depends(only_query(*EXTRACT_PARAMS))],
 )
 async def extract(
@@ -54,6 +55,7 @@ async def extract(
     config = extract_config(options, runtime)
     with runtime.batcher.admit(1):
         data, content_type = await read_single_image(request, runtime)
+        runtime.quota.charge(request, 1)
         features, timings = await runtime.extract(data, content_type, config, until)
         timings["total_ms"] = (time.monotonic() - start) * 1e3
         result = pipeline.to_result(features, descriptor_dtype(options), runtime.model_info, timings)
@@ -92,22 +94,11 @@ def _check_batch_type(content_type: str | None) -> None:
 @router.post(
     "/extract/batch",
     summary="Keypoints and descriptors of several images, results in order",
-    openapi_extra={
-        "requestBody": {
-            "required": True,
-            "content": {
-                wire.MSGPACK: {"schema": {"type": "string", "format": "binary"}},
-                MULTIPART: {
-                    "schema": {
-                        "type": "object",
-                        "properties": {"images": {"type": "array", "items": {"type": "string", "format": "binary"}}},
-                        "required": ["images"],
-                    }
-                },
-            },
-        }
-    },
-    responses=binary_responses("batch result: {wire_version, results: [extract result, ...]}"),
+    openapi_extra=openapi.BATCH_BODY,
+    responses=openapi.responses(
+        *openapi.IMAGE_ERRORS,
+        ok=openapi.binary_ok("batch result: {wire_version, results: [extract result, ...]}"),
+    ),
     dependencies=[Depends(only_query(*EXTRACT_PARAMS))],
 )
 async def extract_batch(
@@ -125,6 +116,7 @@ async def extract_batch(
         images = await _read_batch(request, runtime)
     if not images:
         raise bad_parameter("images", "the batch holds no image", "body")
+    runtime.quota.charge(request, len(images))
     with runtime.batcher.admit(len(images)):
         outcomes = await runtime.extract_all(images, config, until, label="image {}")
         total_ms = (time.monotonic() - start) * 1e3

@@ -9,12 +9,17 @@ import glfeat
 from glfeat.config import PRESETS
 from glfeat_contract import wire
 
+from .. import openapi
 from ..deps import RuntimeDep, only_query
 
 router = APIRouter(tags=["health"], dependencies=[Depends(only_query())])
 
 
-@router.get("/healthz", summary="Liveness: the process answers")
+@router.get(
+    "/healthz",
+    summary="Liveness: the process answers",
+    responses=openapi.get_responses(ok={"description": "alive"}),
+)
 async def healthz() -> dict:
     return {"status": "alive"}
 
@@ -22,7 +27,7 @@ async def healthz() -> dict:
 @router.get(
     "/readyz",
     summary="Readiness: weights loaded and a warm-up pass done (503 before, with Retry-After)",
-    responses={503: {"description": "not ready yet (starting, warming up, failed or shutting down)"}},
+    responses=openapi.readiness_responses(),
 )
 async def readyz(runtime: RuntimeDep):
     if runtime.ready:
@@ -30,7 +35,11 @@ async def readyz(runtime: RuntimeDep):
     return JSONResponse({"status": runtime.state}, status_code=503, headers={"Retry-After": "1"})
 
 
-@router.get("/info", summary="Model, device, precision, batching settings and limits")
+@router.get(
+    "/info",
+    summary="Model, device, precision, batching settings and limits",
+    responses=openapi.get_responses(401, ok={"description": "the server's model, settings and versions"}),
+)
 async def info(runtime: RuntimeDep) -> dict:
     s = runtime.settings
     model = runtime.model
@@ -70,6 +79,11 @@ async def info(runtime: RuntimeDep) -> dict:
     }
 
 
-@router.get("/metrics", summary="Prometheus metrics (text exposition format)")
+@router.get(
+    "/metrics",
+    summary="Prometheus metrics (text exposition format)",
+    response_class=Response,  # its media type is declared in openapi.metrics_responses, not JSON
+    responses=openapi.metrics_responses(),
+)
 async def metrics(runtime: RuntimeDep) -> Response:
     return Response(runtime.metrics.render(), media_type=runtime.metrics.content_type)

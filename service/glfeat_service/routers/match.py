@@ -12,6 +12,7 @@ from glfeat import match as gmatch
 from glfeat_contract import wire
 from glfeat_contract.options import ExtractOptions, MatchOptions, specs
 
+from .. import openapi
 from ..deps import (
     MATCH_PARAMS,
     MULTIPART,
@@ -21,9 +22,7 @@ from ..deps import (
     PairQuery,
     ReadyRuntime,
     ResponseFormat,
-    binary_responses,
     extract_config,
-    image_body_openapi,
     only_query,
     read_upload,
 )
@@ -84,6 +83,7 @@ async def _extract_pair(request: Request, runtime: Runtime, options: ExtractOpti
             if missing:
                 raise bad_parameter(missing[0], f"multipart body lacks the file field(s) {missing}", "body")
             parts = [await read_upload(form[f], f) for f in ("image0", "image1")]
+        runtime.quota.charge(request, 2)
         (feat0, t0), (feat1, t1) = await runtime.extract_all(parts, config, until, label="image{}")
     sets = [
         wire.ExtractResult(f.keypoints, f.scores, f.descriptors, tuple(f.image_size), {}, {}) for f in (feat0, feat1)
@@ -95,23 +95,11 @@ async def _extract_pair(request: Request, runtime: Runtime, options: ExtractOpti
 @router.post(
     "/match",
     summary="Match two images or two feature sets",
-    openapi_extra={
-        "requestBody": {
-            "required": True,
-            "content": {
-                **image_body_openapi(("image0", "image1"), raw=False)["requestBody"]["content"],
-                wire.MSGPACK: {"schema": {"type": "string", "format": "binary"}},
-                wire.JSON: {
-                    "schema": {
-                        "type": "object",
-                        "properties": {"features0": {"type": "object"}, "features1": {"type": "object"}},
-                        "required": ["features0", "features1"],
-                    }
-                },
-            },
-        }
-    },
-    responses=binary_responses("match result (keypoints0/1, matches, match_scores, geometry, model_matrix, inliers)"),
+    openapi_extra=openapi.MATCH_BODY,
+    responses=openapi.responses(
+        *openapi.IMAGE_ERRORS,
+        ok=openapi.binary_ok("match result (keypoints0/1, matches, match_scores, geometry, model_matrix, inliers)"),
+    ),
     dependencies=[Depends(only_query(*PAIR_PARAMS, *MATCH_PARAMS))],
 )
 async def match(
@@ -134,6 +122,7 @@ async def match(
         with runtime.batcher.admit(1):
             body = await request.body()
             f0, f1 = await runtime.in_pool(wire.decode_match_request, body, body_fmt, deadline=until)
+        runtime.quota.charge(request, 1)
         timings = {}
     else:
         raise ServiceError(
