@@ -1,7 +1,8 @@
 """Client side of the GLFeat feature-extraction service (numpy, httpx, msgpack, h5py, Pillow; no torch).
 
 * :class:`GLFeatClient` / :class:`AsyncGLFeatClient`: ``extract``, ``extract_batch``, ``extract_many`` (folders into
-  an hloc ``features.h5``, resumable), ``match``, ``info``, ``health``; retries with backoff, several servers.
+  an hloc ``features.h5``, resumable), ``match``, ``info``, ``health``; retries with backoff, several servers; an
+  API key (``api_key=`` or ``$GLFEAT_API_KEY``) and a request id on every request.
 * ``wire``, ``ExtractResult``, ``MatchResult``, ``WireError``, ``ExtractOptions``, ``MatchOptions``: the wire contract
   (:mod:`glfeat_contract`), which the service and the library import too.
 * :mod:`glfeat_client.hloc`: ``features.h5``, pairs files and ``matches.h5`` as hloc writes them.
@@ -38,9 +39,12 @@ _EXPORTS = {
     "ResponseError": ("errors", "ResponseError"),
     "ServiceError": ("errors", "ServiceError"),
     "BadRequest": ("errors", "BadRequest"),
+    "Unauthorized": ("errors", "Unauthorized"),
+    "RequestTimeout": ("errors", "RequestTimeout"),
     "PayloadTooLarge": ("errors", "PayloadTooLarge"),
     "UnsupportedMediaType": ("errors", "UnsupportedMediaType"),
     "InvalidRequest": ("errors", "InvalidRequest"),
+    "RateLimited": ("errors", "RateLimited"),
     "ServiceUnavailable": ("errors", "ServiceUnavailable"),
     "DeadlineExceeded": ("errors", "DeadlineExceeded"),
 }

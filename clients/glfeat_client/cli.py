@@ -8,10 +8,11 @@
     glfeat-client info --url ...
 
 The server URLs come from ``--url`` (repeatable, or comma-separated), else ``$GLFEAT_URL``, else
-``http://127.0.0.1:8000``. Extraction flags are the fields of :class:`glfeat_client.ExtractOptions`, match flags those
+``http://127.0.0.1:8000``; the API key from ``--api-key``, else ``$GLFEAT_API_KEY`` (better: a flag shows in the
+process list). Extraction flags are the fields of :class:`glfeat_client.ExtractOptions`, match flags those
 of :class:`glfeat_client.MatchOptions`, with the same defaults. Exit status: 0 done, 1 some images were rejected
-(the others are written), 2 bad usage or input, 3 the service could not be reached or failed, 130 interrupted
-(rerun the same command to continue).
+(the others are written), 2 bad usage or input, 3 the service could not be reached, refused the API key or failed,
+130 interrupted (rerun the same command to continue).
 """
 
 from __future__ import annotations
@@ -52,8 +53,15 @@ def _add_client_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--url", action="append", help=f"server base URL, repeatable (default $GLFEAT_URL or {DEFAULT_URL})"
     )
+    parser.add_argument(
+        "--api-key",
+        metavar="TOKEN",
+        help="the service's API key (default $GLFEAT_API_KEY, which keeps it out of the process list)",
+    )
     parser.add_argument("--timeout", type=float, default=60.0, help="seconds per request attempt")
-    parser.add_argument("--retries", type=int, default=6, help="attempts per request (503/504/connection errors)")
+    parser.add_argument(
+        "--retries", type=int, default=6, help="attempts per request (408/429/503/504/connection errors)"
+    )
     parser.add_argument("--concurrency", type=int, help="requests in flight (default: fills every server's batcher)")
 
 
@@ -61,7 +69,9 @@ def _client(args):
     from .client import GLFeatClient, RetryPolicy
 
     urls = args.url or [os.environ.get("GLFEAT_URL", DEFAULT_URL)]
-    return GLFeatClient(urls, timeout=args.timeout, retry=RetryPolicy(attempts=max(1, args.retries)))
+    return GLFeatClient(
+        urls, timeout=args.timeout, retry=RetryPolicy(attempts=max(1, args.retries)), api_key=args.api_key
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -276,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted; what was written is kept: rerun the same command to continue", file=sys.stderr)
         return EXIT_INTERRUPTED
     except GLFeatError as err:
-        print(f"error: {err}", file=sys.stderr)
+        print("error: " + " ".join(str(err).split()), file=sys.stderr)  # one line, whatever the server's detail
         return EXIT_SERVICE
     except (ValueError, TypeError, FileNotFoundError, ImportError) as err:
         print(f"error: {err}", file=sys.stderr)

@@ -2,9 +2,14 @@
 
 Both speak the wire format of :mod:`glfeat_contract.wire`, spread requests over one or more servers (a fleet of GPU
 servers behind no load balancer: each request goes to the reachable server with the fewest requests in flight), and
-retry with exponential backoff on 502/503/504 and on connection errors. A server that answers 503 with
+retry with exponential backoff on 408/429/502/503/504 and on connection errors. A server that answers 429 or 503 with
 ``Retry-After`` is left alone for that long while the others take its requests; with nowhere else to go, the client
 waits that long. Errors are the classes of :mod:`glfeat_client.errors`.
+
+Every request carries ``Authorization: Bearer <key>`` when the client has an API key (``api_key=``, else
+``$GLFEAT_API_KEY``) and ``X-Request-ID``: one uuid4 hex id per call, the same on each of its retries, which are told
+apart by ``X-Request-Attempt`` (1, 2, ...). The errors of a call carry its id (``request_id``, and at the end of the
+message), preferring the one the server echoed; the key appears in no repr, log line or error message.
 
 Example::
 
@@ -24,9 +29,13 @@ the error to raise. ``_send`` only does what it is told, with ``httpx.Client`` a
 from __future__ import annotations
 
 import asyncio
+import logging
+import os
 import random
+import re
 import threading
 import time
+import uuid
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
@@ -37,11 +46,13 @@ from glfeat_contract import wire
 
 from .batch import resolve_images, run_async, run_threaded
 from .errors import (
+    API_KEY_ENV,
     RETRY_STATUSES,
     GLFeatError,
     ResponseError,
     ServiceError,
     TransportError,
+    Unauthorized,
     error_for,
 )
 from .images import ImageSource, Upload, downscaled_upload, map_back, to_upload
@@ -49,12 +60,18 @@ from .options import ExtractOptions, MatchOptions, split_options
 
 T = TypeVar("T")
 
+log = logging.getLogger("glfeat_client")
+
 #: One image's features (numpy arrays): the wire format's result class.
 Features = wire.ExtractResult
 
 DEFAULT_TIMEOUT_S = 60.0
 #: Requests in flight per server when ``GET /info`` cannot say: enough to fill a batch of 8 twice over.
 DEFAULT_CONCURRENCY = 16
+#: A request id the service accepts (and echoes); the client's own are uuid4 hex.
+REQUEST_ID = re.compile(r"[A-Za-z0-9._-]{1,128}")
+#: An API key as it can travel in a header: printable ASCII, no spaces.
+_TOKEN = re.compile(r"[\x21-\x7e]+")
 
 
 @dataclass(frozen=True)
@@ -115,7 +132,7 @@ class ServerPool:
 
     A request goes to the server with the fewest requests in flight among those available now (ties in turn). A
     server that refused a connection is left alone for 0.5 s, doubling with each further failure up to 30 s; one
-    that answered 503 for as long as its ``Retry-After`` says.
+    that answered 429 or 503 for as long as its ``Retry-After`` says.
     """
 
     def __init__(self, urls: Sequence[str]):
@@ -201,15 +218,44 @@ def _retry_after(response: httpx.Response) -> float | None:
         return None  # an HTTP date: not sent by this service
 
 
-def _error(response: httpx.Response) -> ServiceError:
-    detail: Any = response.text[:500]
-    try:
-        body = response.json()
-        if isinstance(body, dict) and "detail" in body:
-            detail = body["detail"]
-    except ValueError:
-        pass
-    return error_for(response.status_code, detail, _retry_after(response), str(response.request.url))
+def _error(response: httpx.Response, body: dict, secret: str | None) -> ServiceError:
+    """The error of an error answer (``body``: its JSON object, or ``{}``), without ``secret`` in it."""
+    detail = _scrub(body["detail"] if "detail" in body else response.text[:500], secret)
+    error = error_for(response.status_code, detail, _retry_after(response), str(response.request.url))
+    if isinstance(error, Unauthorized):
+        error.key_sent = "authorization" in response.request.headers
+    return error
+
+
+def _echoed_id(response: httpx.Response, body: dict | None = None) -> str | None:
+    """The request id the server answered with (``X-Request-ID``, else an error body's ``request_id``), if valid."""
+    value = response.headers.get("x-request-id")
+    if value is None and body is not None:
+        value = body.get("request_id")
+    return value if isinstance(value, str) and REQUEST_ID.fullmatch(value) else None
+
+
+def _scrub(value: Any, secret: str | None) -> Any:
+    """``value`` with ``secret`` blanked out where it is a string (a server that quotes the key back)."""
+    if secret and isinstance(value, str) and secret in value:
+        return value.replace(secret, "[api key]")
+    return value
+
+
+def _resolve_api_key(api_key: str | None, headers: Mapping[str, str]) -> str | None:
+    """The token to send: ``api_key``, else ``$GLFEAT_API_KEY``; none when ``headers`` has its own Authorization or
+    the key is empty."""
+    if any(k.lower() == "authorization" for k in headers):
+        if api_key:
+            raise ValueError("give api_key= or an Authorization header in headers=, not both")
+        return None
+    token = (os.environ.get(API_KEY_ENV, "") if api_key is None else api_key).strip()
+    if not token:
+        return None
+    if not _TOKEN.fullmatch(token):
+        source = "api_key" if api_key is not None else f"${API_KEY_ENV}"
+        raise ValueError(f"{source} must be printable ASCII without spaces: a token as issued, without 'Bearer'")
+    return token
 
 
 def _wire_body(response: httpx.Response) -> tuple[bytes, str]:
@@ -419,6 +465,7 @@ class _Exchange:
 
     def __init__(self, client: _Client, call: _Call, server_url: str | None = None):
         self.client, self.call, self.server_url = client, call, server_url
+        self.request_id = uuid.uuid4().hex  # X-Request-ID of every attempt
         self.attempt = 0  # attempts begun
         self.server: _Server | None = None  # the server of the attempt under way, once chosen
         self.in_flight = False  # its request was handed out and is not answered yet
@@ -441,31 +488,45 @@ class _Exchange:
                 return _Sleep(wait)
         pool.begin(self.server)
         self.in_flight = True
-        return _Send(self.client._request(self.call, self.server))
+        return _Send(self.client._request(self.call, self.server, self.request_id, self.attempt))
 
     def receive(self, answer: httpx.Response | httpx.TransportError) -> None:
         """The answer to the request in flight: the result, another attempt after a backoff, or the error (raised)."""
         call, pool, policy, server = self.call, self.client.pool, self.client.retry, self.server
+        secret = self.client._api_key
         self.server, self.in_flight = None, False
         if isinstance(answer, httpx.TransportError):
             pool.end(server, down=True)
             error: GLFeatError = TransportError(
-                f"{call.method} {server.url}{call.path}: {type(answer).__name__}: {answer}"
+                _scrub(f"{call.method} {server.url}{call.path}: {type(answer).__name__}: {answer}", secret)
             )
+            error.request_id = self.request_id
             retryable = policy.retry_connection_errors and call.retry
+            what = type(answer).__name__
         elif answer.is_success:
             pool.end(server, ok=True)
-            self.decided = _Done(call.parse(answer))
+            try:
+                self.decided = _Done(call.parse(answer))
+            except GLFeatError as err:
+                err.request_id, err.attempts = _echoed_id(answer) or self.request_id, self.attempt
+                raise
             return
         else:
-            error = _error(answer)
+            body = _safe_json(answer)
+            error = _error(answer, body, secret)
+            error.request_id = _echoed_id(answer, body) or self.request_id
             retryable = call.retry and answer.status_code in policy.statuses
             wait = None if error.retry_after is None else min(error.retry_after, policy.max_retry_after_s)
             pool.end(server, ok=False, retry_after=wait if retryable else None)
+            what = str(answer.status_code)
         backoff = self.client._backoff(self.attempt) if retryable else None
         if backoff is None:
             error.attempts = self.attempt
             raise error
+        log.debug(
+            "%s %s%s: %s on attempt %d of %d, again in %.2f s (request id %s)",
+            call.method, server.url, call.path, what, self.attempt, policy.attempts, backoff, error.request_id,
+        )  # fmt: skip
         self.decided = _Sleep(backoff)
 
     def abandon(self) -> None:
@@ -489,6 +550,7 @@ class _Client:
         headers: Mapping[str, str] | None = None,
         max_connections: int = 128,
         seed: int | None = None,
+        api_key: str | None = None,
     ):
         self.pool = ServerPool(_flatten(urls))
         self.retry = retry or RetryPolicy()
@@ -496,6 +558,7 @@ class _Client:
             timeout if isinstance(timeout, httpx.Timeout) else httpx.Timeout(timeout, connect=min(10.0, timeout))
         )
         self.headers = dict(headers or {})
+        self._api_key = _resolve_api_key(api_key, self.headers)
         self._rng = random.Random(seed)
         self._rng_lock = threading.Lock()
         limits = httpx.Limits(max_connections=max_connections, max_keepalive_connections=max_connections)
@@ -505,18 +568,31 @@ class _Client:
     def urls(self) -> list[str]:
         return self.pool.urls
 
-    def __repr__(self) -> str:
-        return f"{type(self).__name__}({', '.join(map(repr, self.urls))})"
+    @property
+    def has_api_key(self) -> bool:
+        """Whether requests carry an API key (``Authorization: Bearer ...``)."""
+        return self._api_key is not None
 
-    def _request(self, call: _Call, server: _Server) -> dict[str, Any]:
-        """The keyword arguments of ``httpx.Client.request`` (and ``AsyncClient.request``) that send ``call``."""
+    def __repr__(self) -> str:
+        key = ", api_key='***'" if self._api_key else ""
+        return f"{type(self).__name__}({', '.join(map(repr, self.urls))}{key})"
+
+    def _request(self, call: _Call, server: _Server, request_id: str | None = None, attempt: int = 1) -> dict[str, Any]:
+        """The keyword arguments of ``httpx.Client.request`` (and ``AsyncClient.request``) that send attempt
+        ``attempt`` of ``call`` (a fresh request id when none is given). The headers are an ``httpx.Headers``,
+        whose repr hides the key."""
+        headers = httpx.Headers({**self.headers, **call.headers})
+        if self._api_key is not None:
+            headers["authorization"] = f"Bearer {self._api_key}"
+        headers["x-request-id"] = request_id or uuid.uuid4().hex
+        headers["x-request-attempt"] = str(attempt)
         return {
             "method": call.method,
             "url": server.url + call.path,
             "params": call.params or None,
             "content": call.content,
             "files": call.files,
-            "headers": {**self.headers, **call.headers},
+            "headers": headers,
             "timeout": self.timeout,
         }
 
@@ -536,9 +612,18 @@ class GLFeatClient(_Client):
         *urls: one or more server base URLs (``http://host:port``), or one list of them.
         timeout: seconds per request attempt (or an ``httpx.Timeout``).
         retry: the :class:`RetryPolicy` (``NO_RETRY`` to fail at once).
-        headers: extra headers on every request (e.g. an auth token for a proxy in front).
+        headers: extra headers on every request. An ``Authorization`` header here is sent as given, instead of
+            the API key (giving both is an error).
         max_connections: the connection pool's size (at least the concurrency you use).
         seed: seed of the backoff jitter (reproducible waits).
+        api_key: the service's API key, sent as ``Authorization: Bearer <api_key>`` on every request; None: the
+            environment variable ``GLFEAT_API_KEY`` if set; ``""``: none even then. A missing or refused key raises
+            :class:`~glfeat_client.errors.Unauthorized` (not retried).
+
+    Request ids: every call sends ``X-Request-ID`` (uuid4 hex), one id per call, the same on each of its retries,
+    with ``X-Request-Attempt`` numbering them (1, 2, ...). Every error a call raises carries the id as
+    ``request_id`` and at the end of its message, preferring the one the server echoed; ``attempts`` says how many
+    requests it made.
     """
 
     _transport = httpx.Client
@@ -618,8 +703,9 @@ class GLFeatClient(_Client):
                 server, so that the server's batcher always has a full batch waiting).
             progress: show a tqdm progress bar (stderr).
             on_error: ``"skip"``: an image the service rejects (400/413/415/422) is reported and the rest goes on;
-                ``"raise"``: stop at the first. Servers that stay unreachable or overloaded past the retries stop
-                the run either way (what was written stays written).
+                ``"raise"``: stop at the first. Servers that stay unreachable, overloaded or over quota (429) past
+                the retries, and a missing or refused API key (401), stop the run either way (what was written
+                stays written).
             overwrite: start ``out`` afresh instead of continuing it.
             on_result: called with ``(name, features)`` after each image is stored (in the caller's thread).
 

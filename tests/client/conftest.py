@@ -1,5 +1,6 @@
 """Fixtures of the client tests: a real service process (``python -m glfeat_service``, ALIKE-N weights) on a loopback
-port, real images from the data root, and a real loopback HTTP proxy that can answer 503 before forwarding.
+port, real images from the data root, and a real loopback HTTP proxy that can answer 503 (or 401, 408, 429...) before
+forwarding, and ask for an API key.
 
 The session server runs one image per network call (``--max-batch-size 1``) with one torch thread: batched
 convolutions round differently from single ones (1e-5 px), and the resume tests compare files bit for bit.
@@ -7,6 +8,7 @@ convolutions round differently from single ones (1e-5 px), and the resume tests 
 
 from __future__ import annotations
 
+import contextlib
 import http.server
 import json
 import os
@@ -38,7 +40,8 @@ def free_port() -> int:
 class ServerProcess:
     """A ``python -m glfeat_service`` subprocess on a free loopback port; stopped with SIGTERM (then SIGKILL)."""
 
-    def __init__(self, weights: Path, *flags: str, log: Path):
+    def __init__(self, weights: Path, *flags: str, log: Path, token: str | None = None):
+        self.token = token  # the API key that /readyz is polled with, if any
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         env = {
@@ -61,7 +64,8 @@ class ServerProcess:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"server exited with {self.proc.returncode}: {self.log.read_text()[-2000:]}")
             try:
-                if httpx.get(self.url + "/readyz", timeout=2.0).status_code == 200:
+                headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
+                if httpx.get(self.url + "/readyz", headers=headers, timeout=2.0).status_code == 200:
                     return
             except httpx.TransportError:
                 pass
@@ -103,12 +107,13 @@ def data() -> Path:
 
 @pytest.fixture(scope="session")
 def start_server(weights, tmp_path_factory):
-    """A factory of extra real servers (flags of ``glfeat serve``), all stopped at the end of the session."""
+    """A factory of extra real servers (flags of ``glfeat serve``; ``token``: the API key to poll /readyz with), all
+    stopped at the end of the session."""
     started: list[ServerProcess] = []
 
-    def start(*flags: str) -> ServerProcess:
+    def start(*flags: str, token: str | None = None) -> ServerProcess:
         log = tmp_path_factory.mktemp("server") / "server.log"
-        server = ServerProcess(weights, *flags, log=log)
+        server = ServerProcess(weights, *flags, log=log, token=token)
         started.append(server)
         server.wait_ready()
         return server
@@ -158,13 +163,45 @@ def strecha(data) -> Path:
 
 
 # --------------------------------------------------------------------------------------------------- proxy
-class Proxy:
-    """A real HTTP server on loopback in front of ``upstream``: it answers 503 with ``Retry-After`` to the first
-    ``fail_first`` requests, then forwards each request and relays the answer. ``log`` lists (path, status)."""
+#: The ``detail`` of the proxy's own answers.
+PROXY_DETAILS = {
+    401: "missing or invalid API key (proxy)",
+    408: "request body not received in time (proxy)",
+    429: "quota exceeded (proxy)",
+    503: "queue full (proxy)",
+}
 
-    def __init__(self, upstream: str, fail_first: int = 0, retry_after: str = "1"):
+
+class Proxy:
+    """A real HTTP server on loopback in front of ``upstream``.
+
+    With ``token``, a request without ``Authorization: Bearer <token>`` gets 401 with ``WWW-Authenticate: Bearer``.
+    The first ``fail_first`` other requests get ``status`` (503 unless told) with ``Retry-After: retry_after``
+    (None: no header) and ``headers``. The proxy's own answers have the service's error body (``detail`` or a
+    default for the status, status,
+    request_id) and echo the request's ``X-Request-ID`` (``headers`` may replace it). Every other request is
+    forwarded, with its Authorization and request-id headers, and the answer relayed. ``log`` lists (path, status)
+    and ``seen`` the headers (lower-case names) of each request.
+    """
+
+    FORWARDED = ("content-type", "accept", "authorization", "x-request-id", "x-request-attempt")
+    RELAYED = ("content-type", "retry-after", "x-glfeat-wire-version", "x-request-id", "www-authenticate")
+
+    def __init__(
+        self,
+        upstream: str,
+        fail_first: int = 0,
+        retry_after: str | None = "1",
+        status: int = 503,
+        headers: dict[str, str] | None = None,
+        token: str | None = None,
+        detail: str | None = None,
+    ):
         self.upstream, self.fail_first, self.retry_after = upstream, fail_first, retry_after
+        self.status, self.extra_headers, self.token, self.detail = status, dict(headers or {}), token, detail
         self.log: list[tuple[str, int]] = []
+        self.seen: list[dict[str, str]] = []
+        self.failed = 0
         self.lock = threading.Lock()
         self.http = httpx.Client(timeout=WAIT_S, trust_env=False)
         proxy = self
@@ -175,27 +212,48 @@ class Proxy:
             def log_message(self, *args):  # quiet
                 pass
 
+            def _refuse(self, status: int, headers: dict[str, str]):
+                request_id = self.headers.get("x-request-id")
+                detail = proxy.detail or PROXY_DETAILS.get(status, "refused (proxy)")
+                body = {"detail": detail, "status": status}
+                headers = {**({"X-Request-ID": request_id} if request_id else {}), **headers}
+                body["request_id"] = next((v for k, v in headers.items() if k.lower() == "x-request-id"), None)
+                payload = json.dumps(body).encode()
+                self.send_response(status)
+                for key, value in headers.items():
+                    self.send_header(key, value)
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(payload)))
+                self.end_headers()
+                self.wfile.write(payload)
+
             def _any(self):
+                with contextlib.suppress(BrokenPipeError, ConnectionResetError):  # the client left (a CLI that exited)
+                    self._handle()
+
+            def _handle(self):
                 body = self.rfile.read(int(self.headers.get("content-length") or 0))
+                path = self.path.split("?")[0]
+                unauthorized = proxy.token is not None and self.headers.get("authorization") != f"Bearer {proxy.token}"
                 with proxy.lock:
-                    refuse = len(proxy.log) < proxy.fail_first
-                    proxy.log.append((self.path.split("?")[0], 503 if refuse else 0))
+                    proxy.seen.append({k.lower(): v for k, v in self.headers.items()})
+                    refuse = not unauthorized and proxy.failed < proxy.fail_first
+                    proxy.failed += refuse
+                    proxy.log.append((path, 401 if unauthorized else proxy.status if refuse else 0))
                     index = len(proxy.log) - 1
-                if refuse:
-                    payload = json.dumps({"detail": "queue full (proxy)", "status": 503}).encode()
-                    self.send_response(503)
-                    self.send_header("Retry-After", proxy.retry_after)
-                    self.send_header("Content-Type", "application/json")
-                    self.send_header("Content-Length", str(len(payload)))
-                    self.end_headers()
-                    self.wfile.write(payload)
+                if unauthorized:
+                    self._refuse(401, {"WWW-Authenticate": "Bearer"})
                     return
-                headers = {k: v for k, v in self.headers.items() if k.lower() in ("content-type", "accept")}
+                if refuse:
+                    retry = {"Retry-After": proxy.retry_after} if proxy.retry_after is not None else {}
+                    self._refuse(proxy.status, {**retry, **proxy.extra_headers})
+                    return
+                headers = {k: v for k, v in self.headers.items() if k.lower() in proxy.FORWARDED}
                 r = proxy.http.request(self.command, proxy.upstream + self.path, content=body, headers=headers)
                 with proxy.lock:
-                    proxy.log[index] = (proxy.log[index][0], r.status_code)
+                    proxy.log[index] = (path, r.status_code)
                 self.send_response(r.status_code)
-                for key in ("content-type", "retry-after", "x-glfeat-wire-version"):
+                for key in proxy.RELAYED:
                     if key in r.headers:
                         self.send_header(key, r.headers[key])
                 self.send_header("Content-Length", str(len(r.content)))
@@ -214,6 +272,11 @@ class Proxy:
         with self.lock:
             return [e for e in self.log if path is None or e[0] == path]
 
+    def headers_of(self, path: str | None = None) -> list[dict[str, str]]:
+        """The headers of each request (to ``path``), in order."""
+        with self.lock:
+            return [h for e, h in zip(self.log, self.seen, strict=True) if path is None or e[0] == path]
+
     def close(self):
         self.server.shutdown()
         self.server.server_close()
@@ -224,8 +287,8 @@ class Proxy:
 def make_proxy():
     proxies: list[Proxy] = []
 
-    def make(upstream: str, fail_first: int = 0, retry_after: str = "1") -> Proxy:
-        p = Proxy(upstream, fail_first, retry_after)
+    def make(upstream: str, fail_first: int = 0, retry_after: str | None = "1", **kwargs) -> Proxy:
+        p = Proxy(upstream, fail_first, retry_after, **kwargs)
         proxies.append(p)
         return p
 
