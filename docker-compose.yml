@@ -8,6 +8,29 @@
 # Prometheus: http://localhost:9090 (alerts: /alerts); Grafana: http://localhost:3000 (dashboard "GLFeat service").
 # The replicas serve the trained weights inside the image (glfeat/weights/glfeat.pth); to serve another checkpoint,
 # mount it into the containers and set GLFEAT_WEIGHTS to its path there.
+#
+# API keys. Every request but /healthz and /readyz needs `Authorization: Bearer <token>`, /metrics included. Two
+# files, made once before the first `up` (`glfeat keys add` prints a new token on stdout and appends its hash to the
+# keys file; it comes with `pip install ./service`):
+#
+#   mkdir -p secrets && chmod 0700 secrets
+#   glfeat keys add prometheus --file secrets/api-keys > secrets/prometheus-token    # Prometheus's own key
+#   glfeat keys add alice --file secrets/api-keys                                    # a client's key: note its token
+#   chmod 0644 secrets/api-keys secrets/prometheus-token
+#
+# secrets/api-keys holds key ids and SHA-256 hashes only; it reaches the replicas as the secret glfeat_api_keys
+# (/run/secrets/glfeat_api_keys, GLFEAT_API_KEYS_FILE). secrets/prometheus-token is the token of the key
+# "prometheus"; it reaches Prometheus as the secret glfeat_prometheus_token, which docker/prometheus/prometheus.yml
+# sends as its bearer credentials. Compose bind-mounts secret files with their host owner and mode, and the
+# containers run as other users (the replicas as 10001, Prometheus as nobody), hence the chmod; the 0700 folder keeps
+# the host's other users out. Other paths: GLFEAT_API_KEYS_FILE_HOST and GLFEAT_PROMETHEUS_TOKEN_FILE_HOST.
+# A key added later works at once (the replicas re-read the file when it changes). `glfeat keys revoke` replaces the
+# file, which a bind mount does not follow: run `docker compose restart` after it (with the profile that is up).
+# Without glfeat on the host, run the same commands in the image, e.g.
+#   docker run --rm --user "$(id -u):$(id -g)" -v "$PWD/secrets:/secrets" --entrypoint glfeat glfeat:cpu \
+#     keys add prometheus --file /secrets/api-keys > secrets/prometheus-token
+#
+# Logs are one JSON object per line (GLFEAT_LOG_FORMAT=json), for log shippers; every response carries X-Request-ID.
 
 name: glfeat
 
@@ -20,8 +43,15 @@ x-glfeat-env: &glfeat-env
   GLFEAT_DECODE_WORKERS: ${GLFEAT_DECODE_WORKERS:-4}
   GLFEAT_REQUEST_TIMEOUT_S: ${GLFEAT_REQUEST_TIMEOUT_S:-30}
   GLFEAT_LOG_LEVEL: ${GLFEAT_LOG_LEVEL:-info}
+  GLFEAT_LOG_FORMAT: ${GLFEAT_LOG_FORMAT:-json}
+  GLFEAT_API_KEYS_FILE: /run/secrets/glfeat_api_keys
+  # images per key and replica, e.g. 600/minute;50/second (429 above); empty: no quota
+  GLFEAT_RATE_LIMIT: ${GLFEAT_RATE_LIMIT:-}
+  # browser origins allowed to call the API, comma-separated; empty: no CORS headers
+  GLFEAT_CORS_ORIGINS: ${GLFEAT_CORS_ORIGINS:-}
 
-# What every replica shares: the image, hardening, graceful stop. One process and one device per container.
+# What every replica shares: the image, hardening, graceful stop, the API keys. One process and one device per
+# container.
 x-glfeat: &glfeat
   init: true
   restart: unless-stopped
@@ -35,6 +65,9 @@ x-glfeat: &glfeat
     - no-new-privileges:true
   expose:
     - "8000"
+  secrets:
+    - source: glfeat_api_keys
+      target: /run/secrets/glfeat_api_keys
 
 x-glfeat-gpu-build: &glfeat-gpu-build
   context: .
@@ -132,6 +165,9 @@ services:
     volumes:
       - ./docker/prometheus:/etc/prometheus:ro
       - prometheus-data:/prometheus
+    secrets:
+      - source: glfeat_prometheus_token
+        target: /run/secrets/glfeat_prometheus_token
     ports:
       - "127.0.0.1:${PROMETHEUS_HOST_PORT:-9090}:9090"
     healthcheck:
@@ -156,6 +192,14 @@ services:
     depends_on:
       prometheus:
         condition: service_healthy
+
+secrets:
+  # the keys file (key ids and token hashes): one '<key-id> <sha256-hex of the token>' per line
+  glfeat_api_keys:
+    file: ${GLFEAT_API_KEYS_FILE_HOST:-./secrets/api-keys}
+  # the token of the key "prometheus", for the scrapes of /metrics
+  glfeat_prometheus_token:
+    file: ${GLFEAT_PROMETHEUS_TOKEN_FILE_HOST:-./secrets/prometheus-token}
 
 volumes:
   prometheus-data:

@@ -15,6 +15,13 @@
 # (glfeat/weights/glfeat.pth), so they are inside the image; GLFEAT_WEIGHTS=/path/in/a/volume.pth serves another
 # checkpoint instead.
 #
+# API keys: the image binds 0.0.0.0, so the service refuses to start without a keys file. Make one with
+# `glfeat keys add KEY_ID --file FILE` (it prints the new token once) and mount it read-only:
+#   docker run --gpus device=0 -p 8000:8000 -v "$PWD/secrets/api-keys:/run/secrets/glfeat_api_keys:ro" \
+#     -e GLFEAT_API_KEYS_FILE=/run/secrets/glfeat_api_keys glfeat:gpu
+# The file must be readable by uid 10001 (it holds hashes only: chmod 0644 is fine). Clients then send
+# `Authorization: Bearer <token>`; /healthz and /readyz (the health check below) stay open.
+#
 # The tree holds four distributions, all installed into the image's virtual environment: glfeat-contract (contract/,
 # the wire format and options), glfeat (., the model library), glfeat-service (service/, the server) and
 # glfeat-client (clients/, the client and its command line).
@@ -56,9 +63,9 @@ RUN --mount=type=cache,target=/root/.cache/pip \
     && pip install -r /tmp/requirements.txt
 
 # 3. the four distributions from the source (weights included, see .dockerignore), into site-packages, not editable,
-#    without dependencies (all installed above; `pip check` proves it). `glfeat serve --help` finds the service's
-#    sub-command through its entry point; `glfeat info` loads the shipped weights, so a broken checkpoint fails the
-#    build here.
+#    without dependencies (all installed above; `pip check` proves it). `glfeat serve --help` and `glfeat keys --help`
+#    find the service's sub-commands through their entry points; `glfeat info` loads the shipped weights, so a broken
+#    checkpoint fails the build here.
 COPY README.md /src/
 COPY contract/README.md /src/contract/
 COPY contract/glfeat_contract/ /src/contract/glfeat_contract/
@@ -72,6 +79,7 @@ RUN --mount=type=cache,target=/root/.cache/pip \
     && pip check \
     && python -c "import glfeat, glfeat_contract, glfeat_client, glfeat_service.app, glfeat_service.cli" \
     && glfeat serve --help > /dev/null \
+    && glfeat keys --help > /dev/null \
     && glfeat info --device cpu
 
 # ---------------------------------------------------------------------------------------------------------- runtime

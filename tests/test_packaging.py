@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -30,10 +31,20 @@ def _venv(path: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def wheelhouse(tmp_path_factory) -> Path:
+def source(tmp_path_factory) -> Path:
+    """A copy of the source tree, so that the builds leave nothing in the checkout."""
+    out = tmp_path_factory.mktemp("src") / "glfeat"
+    shutil.copytree(
+        REPO, out, ignore=shutil.ignore_patterns(".git", ".venv", "runs", "build", "*.egg-info", "__pycache__")
+    )
+    return out
+
+
+@pytest.fixture(scope="module")
+def wheelhouse(tmp_path_factory, source) -> Path:
     """Wheels of the in-tree distributions the service needs (what an index would hold)."""
     out = tmp_path_factory.mktemp("wheels")
-    _run(sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", out, REPO / "contract", REPO)
+    _run(sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", out, source / "contract", source)
     return out
 
 
@@ -43,13 +54,13 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_service_distribution_alone_gives_a_glfeat_serve_that_starts(tmp_path, wheelhouse):
+def test_service_distribution_alone_gives_a_glfeat_serve_that_starts(tmp_path, source, wheelhouse):
     bin_ = _venv(tmp_path / "venv")
     import torch
 
     # the CPU torch this machine has; the service's own requirement (torch>=2.2) is then satisfied as it is
     _run(bin_ / "pip", "install", "-q", f"torch=={torch.__version__.split('+')[0]}")
-    _run(bin_ / "pip", "install", "-q", "--find-links", wheelhouse, REPO / "service")
+    _run(bin_ / "pip", "install", "-q", "--find-links", wheelhouse, source / "service")
     _run(bin_ / "pip", "check")
     assert "glfeat_client" not in _run(bin_ / "python", "-m", "pip", "list", "--format=freeze").replace("-", "_")
     port = _free_port()
@@ -81,9 +92,9 @@ def test_service_distribution_alone_gives_a_glfeat_serve_that_starts(tmp_path, w
         proc.wait(timeout=60)
 
 
-def test_client_installs_without_torch(tmp_path, wheelhouse):
+def test_client_installs_without_torch(tmp_path, source, wheelhouse):
     bin_ = _venv(tmp_path / "venv")
-    _run(bin_ / "pip", "install", "-q", "--find-links", wheelhouse, REPO / "clients")
+    _run(bin_ / "pip", "install", "-q", "--find-links", wheelhouse, source / "clients")
     _run(bin_ / "pip", "check")
     frozen = _run(bin_ / "python", "-m", "pip", "list", "--format=freeze").lower()
     assert "torch" not in frozen and "glfeat-contract" in frozen.replace("_", "-")

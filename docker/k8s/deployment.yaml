@@ -1,5 +1,7 @@
 # One pod = one server process = one GPU (nvidia.com/gpu: 1, from the NVIDIA device plugin). Scale with replicas
-# (kubectl scale deploy/glfeat --replicas=N); the scheduler spreads them over the GPU nodes.
+# (kubectl scale deploy/glfeat --replicas=N); the scheduler spreads them over the GPU nodes. The API keys come from
+# the Secret glfeat-api-keys (kustomization.yaml says how to create it), mounted read-only as a folder (no subPath,
+# so that an updated Secret reaches the running pods).
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -35,6 +37,7 @@ spec:
         runAsNonRoot: true
         runAsUser: 10001
         runAsGroup: 10001
+        fsGroup: 10001
         seccompProfile:
           type: RuntimeDefault
       tolerations:
@@ -68,6 +71,10 @@ spec:
               value: "4"
             - name: GLFEAT_REQUEST_TIMEOUT_S
               value: "30"
+            - name: GLFEAT_API_KEYS_FILE
+              value: /etc/glfeat/keys/api-keys
+            - name: GLFEAT_LOG_FORMAT
+              value: json
           resources:
             requests:
               cpu: "4"
@@ -103,8 +110,16 @@ spec:
           volumeMounts:
             - name: tmp
               mountPath: /tmp
+            - name: api-keys
+              mountPath: /etc/glfeat/keys
+              readOnly: true
       volumes:
         - name: tmp
           emptyDir:
             medium: Memory
             sizeLimit: 256Mi
+        - name: api-keys
+          secret:
+            secretName: glfeat-api-keys
+            # owner root, group fsGroup (10001): readable by the server, not by other users
+            defaultMode: 0440

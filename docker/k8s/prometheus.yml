@@ -1,6 +1,11 @@
 # Prometheus configuration for GLFeat on Kubernetes: every pod of the Deployment is discovered and scraped directly
 # (replica = pod name). Mount it as prometheus.yml with docker/prometheus/rules.yml beside it (e.g. one ConfigMap
 # made from both files); the Prometheus service account needs get/list/watch on pods in the glfeat namespace.
+# /metrics needs an API key: the scrapes send the token of a key "prometheus" (in the glfeat-api-keys Secret, see
+# kustomization.yaml) as a bearer token read from a file. Put the token in a Secret in Prometheus's namespace and
+# mount it into the Prometheus pod at /etc/prometheus/secrets/glfeat-prometheus-token/ (read-only):
+#   kubectl create secret generic glfeat-prometheus-token -n PROMETHEUS_NAMESPACE --from-file=token=./prometheus-token
+# (the prometheus-operator mounts a Prometheus resource's `secrets: [glfeat-prometheus-token]` at that same path).
 global:
   scrape_interval: 10s
   scrape_timeout: 5s
@@ -11,6 +16,9 @@ rule_files:
 
 scrape_configs:
   - job_name: glfeat
+    authorization:
+      type: Bearer
+      credentials_file: /etc/prometheus/secrets/glfeat-prometheus-token/token
     kubernetes_sd_configs:
       - role: pod
         namespaces:

@@ -4,6 +4,8 @@
 # container address, replica = compose service name). Replicas are found by DNS: Docker's embedded DNS answers a
 # compose service name with the addresses of all its containers, so `docker compose up --scale glfeat-cpu=3` is
 # picked up without editing this file. A name whose profile is not running simply resolves to nothing.
+# /metrics needs an API key: the scrapes send the token of the key "prometheus" as a bearer token, read from the
+# compose secret glfeat_prometheus_token (docker-compose.yml says how to make it).
 # Kubernetes: see docker/k8s/prometheus.yml for the pod-discovery job that replaces the dns_sd_configs below.
 
 global:
@@ -25,6 +27,9 @@ rule_files:
 scrape_configs:
   - job_name: glfeat
     metrics_path: /metrics
+    authorization:
+      type: Bearer
+      credentials_file: /run/secrets/glfeat_prometheus_token
     dns_sd_configs:
       - names: [glfeat, glfeat-gpu1, glfeat-cpu]
         type: A

@@ -2,7 +2,9 @@
 Docker Compose v2's ``config`` for the compose file, ``nginx -t`` for the balancer), and structural checks in Python
 of what the checkers do not know about (non-root user, health check on /readyz, dependency layer first, the four
 distributions of the tree installed, each declaring what it imports, weights in the image, the replicas that
-Prometheus scrapes and nginx balances, the Kubernetes manifests).
+Prometheus scrapes and nginx balances, the Kubernetes manifests), and the API keys of every deployment: the image
+refuses to serve without them, the compose replicas and the pods read them from a secret, Prometheus scrapes with a
+bearer token file, nothing turns the keys off, and no token is committed.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 DOCKER = REPO / "docker"
 yaml = pytest.importorskip("yaml", reason="PyYAML is needed to read the compose, Prometheus and Kubernetes files")
+auth = pytest.importorskip("glfeat_service.auth", reason="the service's API keys (glfeat_service.auth)")
 
 DOCKERFILE = DOCKER / "Dockerfile"
 COMPOSE_FILE = REPO / "docker-compose.yml"
@@ -34,6 +37,15 @@ NGINX_CONF = DOCKER / "nginx" / "nginx.conf"
 K8S = DOCKER / "k8s"
 PROFILES = ("gpu", "multi-gpu", "cpu")
 CONTAINER_UID = 10001
+REPLICAS = ("glfeat", "glfeat-gpu1", "glfeat-cpu")
+#: The compose secrets: the keys file for the replicas, the token of the key "prometheus" for Prometheus.
+KEYS_SECRET, TOKEN_SECRET = "glfeat_api_keys", "glfeat_prometheus_token"
+#: Where the compose secrets' files are by default, relative to the compose file (none of them is committed).
+SECRET_FILES = {KEYS_SECRET: "secrets/api-keys", TOKEN_SECRET: "secrets/prometheus-token"}
+#: The settings that open the service up; no shipped deployment file may set them.
+OPENING_SETTINGS = ("ALLOW_UNAUTHENTICATED", "METRICS_PUBLIC")
+#: `glfeat ...` with this interpreter (the tree's installed distributions), wherever the console script is.
+GLFEAT_CLI = [sys.executable, "-c", "import sys; from glfeat.cli import main; sys.exit(main())"]
 
 
 @dataclass(frozen=True)
@@ -188,6 +200,33 @@ def test_dockerfile_healthcheck_entrypoint_and_port():
     env = " ".join(a for k, a in runtime if k == "ENV")
     assert "GLFEAT_HOST=0.0.0.0" in env and "GLFEAT_PORT=8000" in env
     assert [a for k, a in runtime if k == "EXPOSE"] == ["8000"]
+
+
+def dockerfile_env() -> dict[str, str]:
+    """The GLFEAT_* variables that the runtime stage's ENV instructions set."""
+    env = {}
+    for keyword, args in stages(parse_dockerfile(DOCKERFILE))[-1][1]:
+        if keyword == "ENV":
+            env.update(word.split("=", 1) for word in shlex.split(args) if "=" in word)
+    return {k: v for k, v in env.items() if k.startswith("GLFEAT_")}
+
+
+def test_image_refuses_to_serve_without_api_keys(free_port):
+    """The image binds 0.0.0.0 and sets nothing that opens access, so without a keys file the service exits at once,
+    before loading the model, saying how to make one. Run for real with the image's GLFEAT_* variables."""
+    for keyword, args in parse_dockerfile(DOCKERFILE):
+        for setting in OPENING_SETTINGS:
+            assert setting not in args.upper().replace("-", "_"), f"{keyword} {args}"
+    env = dockerfile_env()
+    assert env["GLFEAT_HOST"] == "0.0.0.0" and "GLFEAT_API_KEYS_FILE" not in env, env
+    env.update(GLFEAT_PORT=str(free_port()), GLFEAT_DEVICE="cpu")
+    base = {k: v for k, v in os.environ.items() if not k.startswith("GLFEAT_")}
+    result = subprocess.run([sys.executable, "-m", "glfeat_service"], env={**base, **env}, cwd=REPO,
+                            capture_output=True, text=True, timeout=120, check=False)  # fmt: skip
+    assert result.returncode == 2, result.stdout[-2000:] + result.stderr[-2000:]
+    assert "GLFEAT_API_KEYS_FILE" in result.stderr and "glfeat keys add" in result.stderr, result.stderr[-2000:]
+    for path in ("/readyz", "/healthz"):  # what the HEALTHCHECK and the Kubernetes probes ask: no key needed
+        assert not auth.needs_key(path, auth.Settings(api_keys_file="/run/secrets/glfeat_api_keys")), path
 
 
 def test_healthcheck_script_probes_readyz(free_port):
@@ -562,12 +601,14 @@ def load_compose() -> dict:
     return yaml.safe_load(COMPOSE_FILE.read_text())
 
 
-def compose_config(compose_bin, home: Path, *profiles: str, extra: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
-    """`docker-compose config` with no engine (a socket that does not exist) and an empty home folder."""
+def compose_config(
+    compose_bin, home: Path, *profiles: str, extra: tuple[str, ...] = (), env: dict[str, str] | None = None
+) -> subprocess.CompletedProcess:
+    """`docker-compose config` with no engine (a socket that does not exist), an empty home folder and ``env``."""
     cmd = [compose_bin, "-f", str(COMPOSE_FILE)]
     for p in profiles:
         cmd += ["--profile", p]
-    env = {"PATH": "/usr/bin:/bin", "HOME": str(home), "DOCKER_HOST": "unix:///nonexistent/docker.sock"}
+    env = {"PATH": "/usr/bin:/bin", "HOME": str(home), "DOCKER_HOST": "unix:///nonexistent/docker.sock", **(env or {})}
     return subprocess.run([*cmd, "config", *extra], capture_output=True, text=True, timeout=120, env=env, check=False)
 
 
@@ -595,6 +636,14 @@ def test_compose_config_validates(compose_bin, tmp_path):
         for volume in svc.get("volumes", []):
             if volume["type"] == "bind":
                 assert Path(volume["source"]).exists(), volume["source"]
+    # the secrets' files: by default in secrets/ beside the compose file (made by the user, never committed)
+    assert {name: Path(s["file"]) for name, s in resolved["secrets"].items()} == {
+        name: REPO / path for name, path in SECRET_FILES.items()
+    }
+    for name in REPLICAS:
+        assert [s["source"] for s in services[name]["secrets"]] == [KEYS_SECRET], name
+    assert [s["source"] for s in services["prometheus"]["secrets"]] == [TOKEN_SECRET]
+    assert not {"lb", "grafana"} & {n for n, s in services.items() if s.get("secrets")}, "only who needs them"
 
     # the checker rejects what the schema forbids (a misspelt key in a copy of the file)
     broken = tmp_path / "docker-compose.yml"
@@ -656,6 +705,134 @@ def test_compose_replicas_devices_and_monitoring():
     assert set(services["lb"]["depends_on"]) == multi
     assert all(d["condition"] == "service_healthy" for d in services["lb"]["depends_on"].values())
     assert "./docker/nginx/nginx.conf:/etc/nginx/nginx.conf:ro" in services["lb"]["volumes"]
+
+
+def _secret_target(ref: dict | str) -> tuple[str, str]:
+    """(secret name, path in the container) of a service's secret reference (short or long syntax)."""
+    if isinstance(ref, str):
+        return ref, f"/run/secrets/{ref}"
+    target = ref.get("target", ref["source"])
+    return ref["source"], target if target.startswith("/") else f"/run/secrets/{target}"
+
+
+def _default(value: str) -> str:
+    """The default of a compose ``${VAR:-default}`` value."""
+    match = re.fullmatch(r"\$\{\w+:-([^}]*)\}", value)
+    assert match, f"{value!r} is not ${{VAR:-default}}"
+    return match.group(1)
+
+
+def test_compose_api_keys_logs_and_scrape_token():
+    """The replicas read the keys file from the secret glfeat_api_keys (GLFEAT_API_KEYS_FILE = where it is mounted)
+    and log JSON; Prometheus sends the token of the secret glfeat_prometheus_token as its bearer credentials; the
+    health checks ask /readyz, which needs no key; nothing opens access."""
+    compose = load_compose()
+    services = compose["services"]
+    secrets = compose["secrets"]
+    assert set(secrets) == {KEYS_SECRET, TOKEN_SECRET}
+    for name, path in SECRET_FILES.items():
+        assert _default(secrets[name]["file"]) == f"./{path}", name
+    assert re.search(r"\bGLFEAT_API_KEYS_FILE_HOST\b", secrets[KEYS_SECRET]["file"])
+    assert re.search(r"\bGLFEAT_PROMETHEUS_TOKEN_FILE_HOST\b", secrets[TOKEN_SECRET]["file"])
+
+    for name in REPLICAS:
+        svc = services[name]
+        mounted = dict(_secret_target(ref) for ref in svc["secrets"])
+        assert set(mounted) == {KEYS_SECRET}, f"{name}: the keys file, not Prometheus's token"
+        env = svc["environment"]
+        assert env["GLFEAT_API_KEYS_FILE"] == mounted[KEYS_SECRET], name
+        assert _default(env["GLFEAT_LOG_FORMAT"]) == "json", name
+        assert _default(env["GLFEAT_RATE_LIMIT"]) == "" and _default(env["GLFEAT_CORS_ORIGINS"]) == ""
+        # the image's HEALTHCHECK (GET /readyz on the loopback) is the replicas' health check
+        health = svc.get("healthcheck")
+        assert health is None or health["test"][-1] == "glfeat-healthcheck", name
+        assert mounted[KEYS_SECRET].startswith("/run/secrets/"), name
+    for name, svc in services.items():
+        for setting in OPENING_SETTINGS:
+            assert f"GLFEAT_{setting}" not in svc.get("environment", {}), f"{name} sets GLFEAT_{setting}"
+    text = COMPOSE_FILE.read_text()
+    for setting in OPENING_SETTINGS:
+        assert setting not in text.upper(), setting
+
+    prom_mounts = dict(_secret_target(ref) for ref in services["prometheus"]["secrets"])
+    assert set(prom_mounts) == {TOKEN_SECRET}
+    prom = yaml.safe_load((DOCKER / "prometheus" / "prometheus.yml").read_text())
+    jobs = {j["job_name"]: j for j in prom["scrape_configs"]}
+    assert jobs["glfeat"]["authorization"] == {"type": "Bearer", "credentials_file": prom_mounts[TOKEN_SECRET]}
+    assert not {"bearer_token", "basic_auth"} & set(jobs["glfeat"]), "the token only from the file"
+    assert "authorization" not in jobs["prometheus"], "Prometheus's own metrics need no GLFeat key"
+
+
+def header_commands(path: Path, first: str) -> list[str]:
+    """The shell lines of a file's comment that run ``glfeat keys``: the one starting with ``first`` and those
+    after it, up to the first line that is not a command (``#   `` and a command name)."""
+    lines = [line[4:] for line in path.read_text().splitlines() if line.startswith("#   ")]
+    start = next(i for i, line in enumerate(lines) if line.startswith(first))
+    commands = []
+    for line in lines[start:]:
+        if not re.match(r"(mkdir|chmod|glfeat keys) ", line):
+            break
+        commands.append(line)
+    return commands
+
+
+def run_pasted(commands: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    """Run commands as pasted into bash, with `glfeat` the tree's command line."""
+    bin_dir = cwd / ".bin"
+    bin_dir.mkdir()
+    shim = bin_dir / "glfeat"
+    shim.write_text(f'#!/bin/sh\nexec {shlex.join(GLFEAT_CLI)} "$@"\n')
+    shim.chmod(0o755)
+    env = {**os.environ, "PATH": f"{bin_dir}:/usr/bin:/bin"}
+    env.pop("GLFEAT_API_KEYS_FILE", None)
+    script = "set -euo pipefail\numask 077\n"  # a careful user's umask: the chmod must make the files readable
+    script += "\n".join(commands) + "\n"
+    return subprocess.run(["bash", "-c", script], cwd=cwd, env=env, capture_output=True, text=True, timeout=120,
+                          check=False)  # fmt: skip
+
+
+def test_compose_header_makes_the_secret_files(compose_bin, tmp_path):
+    """The commands of the compose file's header, pasted into a shell in an empty folder, make the two secret files
+    where the compose file looks by default: a keys file with the key "prometheus" whose token is the token file's
+    content, readable by the containers' users, in a folder only the owner can enter; compose resolves them."""
+    commands = header_commands(COMPOSE_FILE, "mkdir")
+    assert any(c.startswith("glfeat keys add prometheus ") for c in commands), commands
+    result = run_pasted(commands, tmp_path)
+    assert result.returncode == 0, result.stderr
+    keys_file, token_file = (tmp_path / SECRET_FILES[s] for s in (KEYS_SECRET, TOKEN_SECRET))
+    keys = {k.key_id: k.digest for k in auth.read_keys(keys_file)}
+    assert "prometheus" in keys and len(keys) >= 2, "Prometheus's key and at least one client key"
+    token = token_file.read_text()
+    assert token.strip() and token.count("\n") == 1, "the token alone on one line"
+    assert keys["prometheus"] == auth.hash_token(token.strip())
+    assert token.strip() not in keys_file.read_text(), "the keys file holds hashes only"
+    for path in (keys_file, token_file):
+        assert (path.stat().st_mode & 0o777) == 0o644, f"{path.name}: readable by uid 10001 and nobody"
+    assert (keys_file.parent.stat().st_mode & 0o777) == 0o700
+    assert result.stdout.strip() and result.stdout.strip() != token.strip(), "the client's token is shown once"
+
+    env = {"GLFEAT_API_KEYS_FILE_HOST": str(keys_file), "GLFEAT_PROMETHEUS_TOKEN_FILE_HOST": str(token_file)}
+    resolved = compose_config(compose_bin, tmp_path, "cpu", extra=("--format", "json"), env=env)
+    assert resolved.returncode == 0, resolved.stderr
+    files = {name: s["file"] for name, s in json.loads(resolved.stdout)["secrets"].items()}
+    assert files == {KEYS_SECRET: str(keys_file), TOKEN_SECRET: str(token_file)}
+
+
+def test_nginx_passes_keys_and_request_ids():
+    """The balancer sends the client's Authorization to the replica (never drops or replaces it) and one request id:
+    the client's X-Request-ID, else its own $request_id, which it also logs."""
+    text = NGINX_CONF.read_text()
+    location = text[text.index("location / {") :]
+    location = location[: location.index("}")]
+    assert "proxy_set_header Authorization $http_authorization;" in location
+    assert re.search(r"proxy_set_header X-Request-ID \$(\w+);", location)
+    variable = re.search(r"proxy_set_header X-Request-ID \$(\w+);", location).group(1)
+    mapping = re.search(r"map \$http_x_request_id \$" + variable + r" \{([^}]*)\}", text)
+    assert mapping and re.search(r"default \$http_x_request_id;", mapping.group(1))
+    assert re.search(r'"" \$request_id;', mapping.group(1)), "nginx's own id when the client sends none"
+    assert f"${variable}" in re.search(r"log_format \w+ ([^;]*);", text, re.S).group(1), "the id in the access log"
+    assert "proxy_pass_request_headers off" not in text and "proxy_hide_header X-Request-ID" not in text
+    assert not re.search(r"proxy_set_header Authorization\s+\"\"", text)
 
 
 def test_nginx_config(nginx_bin, tmp_path):
@@ -758,7 +935,7 @@ def test_kubernetes_manifests():
     assert pod["terminationGracePeriodSeconds"] > float(env["GLFEAT_REQUEST_TIMEOUT_S"]) + 5
     assert pod["securityContext"]["runAsNonRoot"] is True and pod["securityContext"]["runAsUser"] == CONTAINER_UID
     assert container["securityContext"]["readOnlyRootFilesystem"] is True
-    assert {m["mountPath"] for m in container["volumeMounts"]} == {"/tmp"}
+    assert {m["mountPath"] for m in container["volumeMounts"]} == {"/tmp", "/etc/glfeat/keys"}
     annotations = deployment["spec"]["template"]["metadata"]["annotations"]
     assert annotations["prometheus.io/port"] == str(ports["http"]) and annotations["prometheus.io/path"] == "/metrics"
 
@@ -787,3 +964,122 @@ def test_kubernetes_prometheus_config():
     assert keeps[("__meta_kubernetes_pod_container_port_name",)] == "http"
     targets = {r.get("target_label") for r in job["relabel_configs"]}
     assert {"replica", "__metrics_path__"} <= targets
+
+
+def test_kubernetes_api_keys():
+    """The pods read the keys file from the Secret glfeat-api-keys, mounted read-only as a folder (no subPath, so an
+    updated Secret reaches them), readable by the server's group only; GLFEAT_API_KEYS_FILE names the file in it;
+    the probes ask paths that need no key; the Secret is not applied with the manifests (secret.yaml, a placeholder
+    with no key, shows its shape), and kustomization.yaml says how to create it."""
+    kustomization, docs = load_manifests()
+    assert "secret.yaml" not in kustomization["resources"], "re-applying must never replace the real keys"
+    assert not kustomization.get("secretGenerator"), kustomization.get("secretGenerator")
+    (placeholder,) = yaml.safe_load_all((K8S / "secret.yaml").read_text())
+    assert placeholder["kind"] == "Secret" and placeholder["apiVersion"] == "v1"
+    name = placeholder["metadata"]["name"]
+    (data_key,) = placeholder["stringData"]
+    assert auth.parse_keys(placeholder["stringData"][data_key], "secret.yaml") == [], "a placeholder: no key"
+
+    pod = docs["Deployment"]["spec"]["template"]["spec"]
+    (container,) = pod["containers"]
+    volumes = {v["name"]: v for v in pod["volumes"]}
+    (volume,) = [v for v in volumes.values() if "secret" in v]
+    assert volume["secret"]["secretName"] == name and not volume["secret"].get("optional")
+    mode = volume["secret"]["defaultMode"]
+    assert mode & 0o040 and not mode & 0o007, f"{mode:o}: group-readable, not world-readable"
+    assert pod["securityContext"]["fsGroup"] == pod["securityContext"]["runAsGroup"] == CONTAINER_UID
+    (mount,) = [m for m in container["volumeMounts"] if m["name"] == volume["name"]]
+    assert mount["readOnly"] is True and "subPath" not in mount
+    env = {e["name"]: e["value"] for e in container["env"]}
+    assert env["GLFEAT_API_KEYS_FILE"] == f"{mount['mountPath']}/{data_key}"
+    assert env["GLFEAT_LOG_FORMAT"] == "json"
+    assert not {f"GLFEAT_{s}" for s in OPENING_SETTINGS} & set(env), env
+    for probe in ("startupProbe", "readinessProbe", "livenessProbe"):
+        path = container[probe]["httpGet"]["path"]
+        assert not auth.needs_key(path, auth.Settings(api_keys_file=env["GLFEAT_API_KEYS_FILE"])), (probe, path)
+
+    namespace = docs["Namespace"]["metadata"]["name"]
+    text = (K8S / "kustomization.yaml").read_text()
+    create = f"kubectl create secret generic {name} -n {namespace} --from-file={data_key}="
+    assert create in text and create in (K8S / "secret.yaml").read_text(), create
+    assert "glfeat keys add prometheus --file" in text
+    for path in K8S.iterdir():
+        for setting in OPENING_SETTINGS:
+            assert setting not in path.read_text().upper(), (path.name, setting)
+
+
+def test_kubernetes_prometheus_scrapes_with_a_token_file():
+    config = yaml.safe_load((K8S / "prometheus.yml").read_text())
+    (job,) = config["scrape_configs"]
+    authorization = job["authorization"]
+    assert authorization["type"] == "Bearer" and authorization["credentials_file"].startswith("/")
+    assert not {"bearer_token", "basic_auth"} & set(job) and "credentials" not in authorization
+    secret_dir, token_key = authorization["credentials_file"].rsplit("/", 1)
+    secret_name = secret_dir.rsplit("/", 1)[1]
+    create = f"kubectl create secret generic {secret_name} "
+    text = (K8S / "prometheus.yml").read_text()
+    assert create in text and f"--from-file={token_key}=" in text, "how to make the token's Secret"
+
+
+# ------------------------------------------------------------------------------------------------------ tokens
+#: What `glfeat keys add` prints: secrets.token_urlsafe(32), 43 characters of the URL-safe alphabet.
+TOKEN_LIKE = re.compile(r"(?<![A-Za-z0-9_-])[A-Za-z0-9_-]{32,}(?![A-Za-z0-9_-])")
+
+
+def looks_like_a_token(word: str) -> bool:
+    """Not a hexadecimal hash (hashes of tokens may be committed), and random-looking: many distinct characters (a
+    43-character token has about 31, identifiers and metric names under 20), or digits and both cases."""
+    if re.fullmatch(r"[0-9a-fA-F]+", word):
+        return False
+    mixed = all(re.search(c, word) for c in ("[0-9]", "[a-z]", "[A-Z]"))
+    return len(set(word)) >= 21 or mixed
+
+
+def deployment_files() -> list[Path]:
+    files = [COMPOSE_FILE, REPO / ".dockerignore", *(p for p in DOCKER.rglob("*") if p.is_file())]
+    return [p for p in files if "__pycache__" not in p.parts]
+
+
+def test_no_token_is_committed(tmp_path):
+    """No deployment file holds a token (hashes are fine), an inline bearer token or inline credentials; no secret
+    file is tracked by git or reaches the image's build context; the check itself spots a real token."""
+    for path in deployment_files():
+        text = path.read_text(errors="replace")
+        tokens = [w for w in TOKEN_LIKE.findall(text) if looks_like_a_token(w)]
+        assert not tokens, f"{path.relative_to(REPO)}: {tokens}"
+        bearer = re.findall(r"Bearer[ \t]+([^\s<>\"'`$]+)", text)
+        assert all(b.startswith("error=") for b in bearer), f"{path.relative_to(REPO)}: Bearer {bearer}"
+        if path.suffix in (".yml", ".yaml"):
+            for doc in yaml.safe_load_all(text):
+                assert not _inline_credentials(doc), f"{path.relative_to(REPO)}: {_inline_credentials(doc)}"
+    # the check recognises what `glfeat keys add` prints
+    result = subprocess.run([*GLFEAT_CLI, "keys", "add", "probe", "--file", str(tmp_path / "keys")],
+                            capture_output=True, text=True, timeout=60, check=False)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    (token,) = TOKEN_LIKE.findall(result.stdout)
+    assert token == result.stdout.strip() and looks_like_a_token(token), token
+    (line,) = (tmp_path / "keys").read_text().splitlines()
+    assert not [w for w in TOKEN_LIKE.findall(line) if looks_like_a_token(w)], "a keys file line is no token"
+
+    rules = dockerignore_rules()
+    for path in SECRET_FILES.values():
+        assert not in_build_context(path, rules), f"{path} must stay out of the build context"
+    git = shutil.which("git")
+    if git and (REPO / ".git").exists():
+        tracked = subprocess.run([git, "-C", str(REPO), "ls-files", "secrets", *SECRET_FILES.values()],
+                                 capture_output=True, text=True, timeout=60, check=False)  # fmt: skip
+        assert tracked.returncode == 0 and tracked.stdout == "", tracked.stdout
+
+
+def _inline_credentials(doc) -> list[str]:
+    """Keys of a YAML document that would carry a secret inline (Prometheus's bearer_token or credentials)."""
+    found = []
+    if isinstance(doc, dict):
+        for key, value in doc.items():
+            if key in ("bearer_token", "credentials", "password") and isinstance(value, str) and value:
+                found.append(key)
+            found += _inline_credentials(value)
+    elif isinstance(doc, list):
+        for item in doc:
+            found += _inline_credentials(item)
+    return found

@@ -1,20 +1,29 @@
 """A real Prometheus (Debian's package) scrapes a real service process with the project's scrape config and rules;
 every PromQL expression of the Grafana dashboard and of the alert rules is evaluated through Prometheus's HTTP API.
 
-- the service: ``python -m glfeat_service`` on a free loopback port, the shipped weights, CPU;
+- API keys: a keys file made by ``glfeat keys add`` in a temporary folder, with the key ``prometheus`` (its token
+  written to a file the way docker-compose.yml's header makes it, ``glfeat keys add ... > token-file``) and a client
+  key for the traffic;
+- the service: ``python -m glfeat_service`` on a free loopback port, the shipped weights, CPU, that keys file, JSON
+  logs (as in the compose file);
 - Prometheus: its own process on another free loopback port (never the package's 9090 service), a temporary storage
-  folder, and a copy of docker/prometheus/prometheus.yml whose discovery is replaced by the service's address and
-  whose intervals are 1 s, so that a few seconds give several scrapes and rule evaluations;
+  folder, and a copy of docker/prometheus/prometheus.yml whose discovery is replaced by the service's address, whose
+  bearer ``credentials_file`` is the token file and whose intervals are 1 s, so that a few seconds give several
+  scrapes and rule evaluations;
 - traffic: a bounded set of good requests (small images) and bad ones (400, 404, 415, 422), so that the success,
   batch and error series exist;
 - then: every dashboard expression returns data (device memory may be empty on CPU, but its metric must be
   exported), every rule expression is valid and those alerts that must not fire here return nothing, every rule
-  evaluates without error, and every metric name in the dashboard and the rules is one the service exports.
+  evaluates without error, and every metric name in the dashboard and the rules is one the service exports;
+- and the keys are needed: /metrics without the token, or with a wrong one, is 401, also for a Prometheus scraping
+  with the project's config but no valid token (target down, the 401 as its last error).
 """
 
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
+import hashlib
 import json
 import math
 import os
@@ -35,6 +44,10 @@ yaml = pytest.importorskip("yaml", reason="PyYAML is needed to rewrite the Prome
 REPO = Path(__file__).resolve().parents[2]
 PROM_DIR = REPO / "docker" / "prometheus"
 DASHBOARD = REPO / "docker" / "grafana" / "dashboards" / "glfeat.json"
+#: Where the compose file mounts Prometheus's token (its secret glfeat_prometheus_token).
+COMPOSE_TOKEN_FILE = "/run/secrets/glfeat_prometheus_token"
+#: `glfeat ...` with this interpreter (the tree's installed distributions), wherever the console script is.
+GLFEAT_CLI = [sys.executable, "-c", "import sys; from glfeat.cli import main; sys.exit(main())"]
 
 # Grafana's macros and the dashboard's variable, as Grafana would expand them for "All" replicas.
 GRAFANA_SUBSTITUTIONS = {"$__rate_interval": "30s", "$__interval": "5s", "$__range": "5m", "$instance": ".*"}
@@ -87,6 +100,21 @@ def _png(width: int, height: int, seed: int) -> bytes:
     return data.tobytes()
 
 
+def _bearer(token: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {token}"}
+
+
+def glfeat_keys_add(key_id: str, keys_file: Path, token_file: Path) -> str:
+    """``glfeat keys add KEY_ID --file KEYS_FILE > TOKEN_FILE``, as a user would paste it; returns the token."""
+    with open(token_file, "w") as out:
+        result = subprocess.run([*GLFEAT_CLI, "keys", "add", key_id, "--file", str(keys_file)], stdout=out,
+                                stderr=subprocess.PIPE, text=True, timeout=60, check=False)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    token = token_file.read_text()
+    assert token.endswith("\n") and token.strip() and token.count("\n") == 1, "one token line on stdout"
+    return token.strip()
+
+
 # --------------------------------------------------------------------------------------------------- fixtures
 @pytest.fixture(scope="module")
 def workdir(tmp_path_factory) -> Path:
@@ -94,8 +122,29 @@ def workdir(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def service(workdir, free_port):
-    """A real service process (uvicorn) on a free loopback port; yields its base URL."""
+def keys(workdir) -> dict:
+    """A keys file with the keys ``prometheus`` (token in ``prometheus-token``, the compose layout) and ``tests``."""
+    folder = workdir / "secrets"
+    folder.mkdir()
+    keys_file = folder / "api-keys"
+    out = {"file": keys_file, "prometheus_token_file": folder / "prometheus-token"}
+    out["prometheus"] = glfeat_keys_add("prometheus", keys_file, out["prometheus_token_file"])
+    out["tests"] = glfeat_keys_add("tests", keys_file, folder / "tests-token")
+    # the file holds ids and hashes only: `<key-id> <sha256-hex of the token>`, never a token
+    lines = [line.split() for line in keys_file.read_text().splitlines() if line.strip()]
+    assert lines == [[k, hashlib.sha256(out[k].encode()).hexdigest()] for k in ("prometheus", "tests")], lines
+    assert out["prometheus"] not in keys_file.read_text() and out["tests"] not in keys_file.read_text()
+    return out
+
+
+@pytest.fixture(scope="module")
+def client_headers(keys) -> dict[str, str]:
+    return _bearer(keys["tests"])
+
+
+@pytest.fixture(scope="module")
+def service(workdir, free_port, keys):
+    """A real service process (uvicorn) on a free loopback port with the keys file; yields its base URL."""
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("GLFEAT_")}
     env.update(
@@ -106,7 +155,9 @@ def service(workdir, free_port):
         GLFEAT_DECODE_WORKERS="2",
         GLFEAT_MAX_BATCH_SIZE="4",
         GLFEAT_MAX_DELAY_MS="20",
-        GLFEAT_LOG_LEVEL="warning",
+        GLFEAT_API_KEYS_FILE=str(keys["file"]),
+        GLFEAT_LOG_FORMAT="json",
+        GLFEAT_LOG_LEVEL="info",
         OMP_NUM_THREADS="1",
     )
     log = workdir / "service.log"
@@ -123,13 +174,25 @@ def service(workdir, free_port):
         _stop(proc)
 
 
-@pytest.fixture(scope="module")
-def test_config(workdir, service, free_port, promtool_bin) -> tuple[Path, str]:
-    """docker/prometheus/prometheus.yml with the discovery pointed at the test service and 1 s intervals."""
+def project_config(token_file: Path) -> dict:
+    """docker/prometheus/prometheus.yml with the glfeat job's bearer token read from ``token_file`` instead of the
+    compose secret, and the rules files by absolute path."""
     config = yaml.safe_load((PROM_DIR / "prometheus.yml").read_text())
+    jobs = {job["job_name"]: job for job in config["scrape_configs"]}
+    authorization = jobs["glfeat"]["authorization"]
+    assert authorization == {"type": "Bearer", "credentials_file": COMPOSE_TOKEN_FILE}, authorization
+    authorization["credentials_file"] = str(token_file)
+    config["rule_files"] = [str(PROM_DIR / name) for name in config["rule_files"]]
+    return config
+
+
+@pytest.fixture(scope="module")
+def test_config(workdir, service, free_port, promtool_bin, keys) -> tuple[Path, str]:
+    """docker/prometheus/prometheus.yml with the discovery pointed at the test service, the token file of the key
+    ``prometheus`` and 1 s intervals."""
+    config = project_config(keys["prometheus_token_file"])
     prom_address = f"127.0.0.1:{free_port()}"
     config["global"].update(scrape_interval="1s", scrape_timeout="1s", evaluation_interval="1s")
-    config["rule_files"] = [str(PROM_DIR / name) for name in config["rule_files"]]
     jobs = {job["job_name"]: job for job in config["scrape_configs"]}
     glfeat = jobs["glfeat"]
     (dns,) = glfeat.pop("dns_sd_configs")
@@ -149,9 +212,14 @@ def test_config(workdir, service, free_port, promtool_bin) -> tuple[Path, str]:
 def prometheus(workdir, test_config, prometheus_bin):
     """Our own Prometheus process; yields an httpx client on its API."""
     config, address = test_config
+    with run_prometheus(prometheus_bin, config, address, workdir / "tsdb", workdir / "prometheus.log") as client:
+        yield client
+
+
+@contextlib.contextmanager
+def run_prometheus(prometheus_bin: str, config: Path, address: str, storage: Path, log: Path):
+    """A Prometheus process on ``address``; yields an httpx client on its API (``.proc`` and ``.log`` set)."""
     assert not address.endswith(":9090")
-    log = workdir / "prometheus.log"
-    storage = workdir / "tsdb"
     with open(log, "w") as out:
         proc = subprocess.Popen(
             [
@@ -161,7 +229,7 @@ def prometheus(workdir, test_config, prometheus_bin):
                 f"--web.listen-address={address}",
                 "--log.level=warn",
             ],
-            cwd=workdir,
+            cwd=storage.parent,
             stdout=out,
             stderr=subprocess.STDOUT,
         )
@@ -186,8 +254,10 @@ def _value(prom, expr: str) -> float | None:
     return float(result[0]["value"][1]) if result else None
 
 
-def _service_counter(url: str, name: str) -> float:
-    text = httpx.get(f"{url}/metrics", timeout=10).text
+def _service_counter(url: str, name: str, headers: dict[str, str]) -> float:
+    response = httpx.get(f"{url}/metrics", headers=headers, timeout=10)
+    assert response.status_code == 200, response.text[:300]
+    text = response.text
     return sum(float(line.split()[-1]) for line in text.splitlines() if line.startswith(name + " ") or
                line.startswith(name + "{"))  # fmt: skip
 
@@ -222,11 +292,11 @@ def _send_round(client: httpx.Client, images: list[bytes], sent: dict) -> None:
         sent["bad"][str(status)] = sent["bad"].get(str(status), 0) + 1
 
 
-def _scraped(prometheus, service) -> None:
+def _scraped(prometheus, service, headers) -> None:
     """Wait until Prometheus holds the service's current request and image counts."""
     api = 'glfeat_requests_total{endpoint=~"/extract|/extract/batch|/match|other"}'
-    want_images = _service_counter(service, "glfeat_images_total")
-    want_requests = _service_counter(service, api)
+    want_images = _service_counter(service, "glfeat_images_total", headers)
+    want_requests = _service_counter(service, api, headers)
 
     def caught_up() -> bool:
         images = _value(prometheus, "sum(glfeat_images_total)") or 0
@@ -237,21 +307,21 @@ def _scraped(prometheus, service) -> None:
 
 
 @pytest.fixture(scope="module")
-def traffic(service, prometheus) -> dict:
+def traffic(service, prometheus, client_headers) -> dict:
     """Bounded traffic in two rounds with a scrape between them (so every counter rises between two samples and
     every rate is positive), after Prometheus has scraped the idle service twice; returns what was sent."""
     _wait(lambda: (_value(prometheus, 'count_over_time(up{job="glfeat"}[1m])') or 0) >= 2, DATA_TIMEOUT_S,
           "two scrapes of the idle service", prometheus.proc, prometheus.log)  # fmt: skip
     images = [_png(64 + 16 * (i % 3), 48 + 16 * (i % 2), i) for i in range(4)]
     sent = {"images": 0, "bad": {}}
-    with httpx.Client(base_url=service, timeout=60) as client:
+    with httpx.Client(base_url=service, timeout=60, headers=client_headers) as client:
         for _ in range(2):
             _send_round(client, images, sent)
-            _scraped(prometheus, service)
+            _scraped(prometheus, service, client_headers)
     t_sent = time.time()
     _wait(lambda: _rules_evaluated_since(prometheus, t_sent), DATA_TIMEOUT_S, "the rules to be evaluated",
           prometheus.proc, prometheus.log)  # fmt: skip
-    assert _service_counter(service, "glfeat_images_total") >= sent["images"]
+    assert _service_counter(service, "glfeat_images_total", client_headers) >= sent["images"]
     return sent
 
 
@@ -302,11 +372,21 @@ def metric_names(expr: str) -> set[str]:
 
 
 # ------------------------------------------------------------------------------------------------------ tests
-def test_promtool_checks_the_project_files(promtool_bin):
-    config = subprocess.run([promtool_bin, "check", "config", str(PROM_DIR / "prometheus.yml")],
+def test_promtool_checks_the_project_files(promtool_bin, tmp_path):
+    """promtool on the project's config (its token file, the compose secret, replaced by one that exists: promtool
+    checks that it does) and rules."""
+    token_file = tmp_path / "prometheus-token"
+    token_file.write_text("placeholder\n")
+    path = tmp_path / "prometheus.yml"
+    path.write_text(yaml.safe_dump(project_config(token_file), sort_keys=False))
+    config = subprocess.run([promtool_bin, "check", "config", str(path)],
                             capture_output=True, text=True, timeout=60)  # fmt: skip
     assert config.returncode == 0, config.stdout + config.stderr
     assert "1 rule files found" in config.stdout + config.stderr
+    token_file.unlink()
+    missing = subprocess.run([promtool_bin, "check", "config", str(path)],
+                             capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert missing.returncode != 0 and str(token_file) in missing.stdout + missing.stderr, "promtool checks the file"
     rules = subprocess.run([promtool_bin, "check", "rules", str(PROM_DIR / "rules.yml")],
                            capture_output=True, text=True, timeout=60)  # fmt: skip
     assert rules.returncode == 0, rules.stdout + rules.stderr
@@ -314,16 +394,17 @@ def test_promtool_checks_the_project_files(promtool_bin):
 
 
 def test_targets_are_scraped_with_the_project_relabelling(prometheus, traffic):
+    """The scrapes succeed with the bearer token of the key ``prometheus`` (a /metrics that needs a key)."""
     targets = prometheus.get("/api/v1/targets").json()["data"]["activeTargets"]
     glfeat = [t for t in targets if t["labels"]["job"] == "glfeat"]
-    assert len(glfeat) == 1 and glfeat[0]["health"] == "up", glfeat
+    assert len(glfeat) == 1 and glfeat[0]["health"] == "up" and not glfeat[0]["lastError"], glfeat
     assert glfeat[0]["labels"]["replica"] == "glfeat"  # from __meta_dns_name, as in the compose stack
     assert {t["labels"]["job"] for t in targets} == {"glfeat", "prometheus"}
     assert all(t["health"] == "up" for t in targets), targets
 
 
-def test_dashboard_expressions_return_data(prometheus, traffic, service):
-    exported = _exported_names(service)
+def test_dashboard_expressions_return_data(prometheus, traffic, service, client_headers):
+    exported = _exported_names(service, client_headers)
     empty = []
     for name, expr in dashboard_expressions():
         unknown = {m for m in metric_names(expr) if m not in exported}
@@ -357,8 +438,8 @@ def test_dashboard_variable_query(prometheus, traffic, service):
         assert service.removeprefix("http://") in values
 
 
-def test_rule_expressions_are_valid_and_quiet(prometheus, traffic, service):
-    exported = _exported_names(service)
+def test_rule_expressions_are_valid_and_quiet(prometheus, traffic, service, client_headers):
+    exported = _exported_names(service, client_headers)
     for name, expr in rule_expressions():
         unknown = {m for m in metric_names(expr) if m not in exported}
         assert not unknown, f"{name}: the service does not export {unknown}"
@@ -387,11 +468,13 @@ def test_alert_expressions_fire_when_they_should(prometheus, traffic):
     assert query(prometheus, not_ready)["result"]
 
 
-def _exported_names(url: str) -> set[str]:
+def _exported_names(url: str, headers: dict[str, str]) -> set[str]:
     """Every metric and sample name in the service's /metrics (HELP lines included, so labelled metrics without
     samples yet, such as the CUDA memory gauges on a CPU service, count)."""
     names = set()
-    for line in httpx.get(f"{url}/metrics", timeout=10).text.splitlines():
+    response = httpx.get(f"{url}/metrics", headers=headers, timeout=10)
+    assert response.status_code == 200, response.text[:300]
+    for line in response.text.splitlines():
         if line.startswith("# HELP ") or line.startswith("# TYPE "):
             names.add(line.split()[2])
         elif line and not line.startswith("#"):
@@ -399,10 +482,64 @@ def _exported_names(url: str) -> set[str]:
     return names
 
 
-def test_nginx_balancer_in_front_of_the_service(service, nginx_bin, workdir, free_port):
+def _assert_refused(response: httpx.Response, challenge: str) -> None:
+    """The service's 401: its error body and a bearer challenge."""
+    assert response.status_code == 401, (response.status_code, response.text[:300])
+    assert response.headers["WWW-Authenticate"].startswith(challenge), response.headers
+    body = response.json()
+    assert body["status"] == 401 and body["request_id"] == response.headers["X-Request-ID"], body
+
+
+def test_the_service_needs_a_key(service, keys):
+    """What the keys file changes on the running service: /metrics and the API need the token; the probes do not."""
+    with httpx.Client(base_url=service, timeout=30) as client:
+        for path in ("/healthz", "/readyz"):  # Docker's health check and the Kubernetes probes send no key
+            assert client.get(path).status_code == 200, path
+        _assert_refused(client.get("/metrics"), "Bearer")
+        _assert_refused(client.get("/metrics", headers=_bearer("not-a-key")), 'Bearer error="invalid_token"')
+        assert client.get("/metrics", headers=_bearer(keys["prometheus"])).status_code == 200
+        image = _png(64, 48, 1)
+        png = {"Content-Type": "image/png"}
+        _assert_refused(client.post("/extract", content=image, headers=png), "Bearer")
+        _assert_refused(client.get("/no-such-endpoint"), "Bearer")  # unknown paths too: nothing is probed
+        response = client.post("/extract", content=image, headers={**png, **_bearer(keys["tests"])})
+        assert response.status_code == 200, response.text[:300]
+
+
+def test_a_scrape_without_the_token_is_refused(service, keys, prometheus_bin, workdir, free_port):
+    """Prometheus with the project's config but a wrong token file, and a copy of the job without any authorization:
+    both targets are down, with the service's 401 as the last error."""
+    wrong = workdir / "wrong-token"
+    wrong.write_text("not-the-prometheus-token\n")
+    config = project_config(wrong)
+    config["global"].update(scrape_interval="1s", scrape_timeout="1s", evaluation_interval="1s")
+    config["rule_files"] = []
+    glfeat = next(job for job in config["scrape_configs"] if job["job_name"] == "glfeat")
+    glfeat.pop("dns_sd_configs")
+    glfeat["static_configs"] = [{"targets": [service.removeprefix("http://")]}]
+    anonymous = {k: v for k, v in glfeat.items() if k != "authorization"} | {"job_name": "glfeat-anonymous"}
+    config["scrape_configs"] = [glfeat, anonymous]
+    path = workdir / "prometheus-refused.yml"
+    path.write_text(yaml.safe_dump(config, sort_keys=False))
+    storage, log = workdir / "tsdb-refused", workdir / "prometheus-refused.log"
+    with run_prometheus(prometheus_bin, path, f"127.0.0.1:{free_port()}", storage, log) as prom:
+
+        def refused() -> dict | None:
+            targets = prom.get("/api/v1/targets").json()["data"]["activeTargets"]
+            errors = {t["labels"]["job"]: t["lastError"] for t in targets if t["health"] == "down"}
+            return errors if len(errors) == 2 else None
+
+        errors = _wait(refused, DATA_TIMEOUT_S, "both targets to be scraped and refused", prom.proc, prom.log)
+    assert set(errors) == {"glfeat", "glfeat-anonymous"}
+    assert all("401" in error for error in errors.values()), errors
+
+
+def test_nginx_balancer_in_front_of_the_service(service, nginx_bin, workdir, free_port, client_headers):
     """The compose file's nginx config, run for real: one upstream is the service, the other a port where nothing
     listens (a replica that is down). Every request still succeeds (proxy_next_upstream), /metrics stays
-    per-replica (404 through the balancer), and the service's headers pass through."""
+    per-replica (404 through the balancer), the client's Authorization reaches the service and the service's 401 the
+    client, and one request id runs through: the client's, or nginx's own when it sends none, in nginx's access log,
+    the service's JSON log line and the response."""
     text = (REPO / "docker" / "nginx" / "nginx.conf").read_text()
     lb_port, dead_port = free_port(), free_port()
     text = text.replace("server glfeat:8000", f"server {service.removeprefix('http://')}")
@@ -418,17 +555,39 @@ def test_nginx_balancer_in_front_of_the_service(service, nginx_bin, workdir, fre
             stdout=out,
             stderr=subprocess.STDOUT,
         )
+    png = {"Content-Type": "image/png"}
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{lb_port}", timeout=60) as client:
             _wait(lambda: client.get("/nginx-health").status_code == 200, START_TIMEOUT_S, "nginx", proc, log)
             image = _png(64, 48, 0)
-            for _ in range(4):
-                response = client.post("/extract", content=image, headers={"Content-Type": "image/png"})
+            for i in range(4):
+                request_id = f"deploy-test-{i}"
+                headers = {**png, **client_headers, "X-Request-ID": request_id}
+                response = client.post("/extract", content=image, headers=headers)
                 assert response.status_code == 200, response.text[:300]
                 assert response.headers["X-GLFeat-Wire-Version"]
-            assert client.get("/readyz").status_code == 200
-            assert client.get("/metrics").status_code == 404
-            bad = client.post("/extract", content=b"x", headers={"Content-Type": "image/png"})
+                assert response.headers["X-Request-ID"] == request_id
+            assert client.get("/readyz").status_code == 200  # open, as for the replicas' health checks
+            assert client.get("/metrics", headers=client_headers).status_code == 404
+            bad = client.post("/extract", content=b"x", headers={**png, **client_headers})
             assert bad.status_code == 400 and bad.json()["status"] == 400  # the service's error body, not nginx's
+            _assert_refused(client.post("/extract", content=image, headers=png), "Bearer")
+            wrong = {**png, "Authorization": "Bearer not-a-key"}
+            _assert_refused(client.post("/extract", content=image, headers=wrong), 'Bearer error="invalid_token"')
+
+            response = client.post("/extract", content=image, headers={**png, **client_headers})
+            assert response.status_code == 200, response.text[:300]
+            generated = response.headers["X-Request-ID"]
+            assert re.fullmatch(r"[0-9a-f]{32}", generated), generated
+
+            def logged() -> bool:
+                in_nginx = f"request_id={generated}" in log.read_text()
+                access = [json.loads(line) for line in (workdir / "service.log").read_text().splitlines()
+                          if line.startswith("{") and generated in line]  # fmt: skip
+                return in_nginx and any(
+                    line["request_id"] == generated and "key=tests" in line["message"] for line in access
+                )
+
+            _wait(logged, DATA_TIMEOUT_S, "the request id in nginx's and the service's logs", proc, log)
     finally:
         _stop(proc)
