@@ -42,6 +42,8 @@ x-glfeat-env: &glfeat-env
   GLFEAT_MAX_QUEUE: ${GLFEAT_MAX_QUEUE:-128}
   GLFEAT_DECODE_WORKERS: ${GLFEAT_DECODE_WORKERS:-4}
   GLFEAT_REQUEST_TIMEOUT_S: ${GLFEAT_REQUEST_TIMEOUT_S:-30}
+  # after SIGTERM: /readyz answers 503 for this long while requests are still served, then in-flight requests drain
+  GLFEAT_SHUTDOWN_GRACE_S: ${GLFEAT_SHUTDOWN_GRACE_S:-5}
   GLFEAT_LOG_LEVEL: ${GLFEAT_LOG_LEVEL:-info}
   GLFEAT_LOG_FORMAT: ${GLFEAT_LOG_FORMAT:-json}
   GLFEAT_API_KEYS_FILE: /run/secrets/glfeat_api_keys
@@ -55,7 +57,8 @@ x-glfeat-env: &glfeat-env
 x-glfeat: &glfeat
   init: true
   restart: unless-stopped
-  # uvicorn drains in-flight requests for up to GLFEAT_REQUEST_TIMEOUT_S + 5 s after SIGTERM.
+  # After SIGTERM: GLFEAT_SHUTDOWN_GRACE_S of /readyz 503 while serving, then in-flight requests drain for up to
+  # GLFEAT_REQUEST_TIMEOUT_S + 5 s; the process exits 0. 5 + 30 + 5 s, and a margin.
   stop_grace_period: 45s
   read_only: true
   tmpfs:

@@ -3,6 +3,7 @@ those of :mod:`tests.data_paths`)."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import cv2
@@ -16,6 +17,8 @@ from tests.data_paths import alike_n_path, data_root
 
 def pytest_configure(config):
     torch.set_num_threads(2)
+    # servers the tests start stop at once; tests/service/test_drain.py sets the grace it is about explicitly
+    os.environ.setdefault("GLFEAT_SHUTDOWN_GRACE_S", "0")
 
 
 def read_rgb(path: Path) -> np.ndarray:

@@ -12,11 +12,17 @@ same structure; only arrays differ:
 ``wire_version``, ``keypoints`` (N, 2) ``<f4`` x/y in pixels of the original image (pixel centres at integers),
 ``scores`` (N,) ``<f4``, ``descriptors`` (N, D) ``<f4`` or ``<f2`` unit L2 norm, ``image_size`` ``[width, height]``,
 ``model`` ``{"name", "weights", "version"}`` and ``timings`` ``{"decode_ms", "queue_ms", "inference_ms",
-"total_ms"}``. A batch response is ``{"wire_version", "results": [extract response, ...]}`` in request order. A match
-response has ``keypoints0``, ``keypoints1``, ``image_size0``, ``image_size1``, ``matches`` (M, 2) ``<i8`` index pairs
-into keypoints0/keypoints1, ``match_scores`` (M,) ``<f4`` cosine similarities, ``geometry`` (``"homography"``,
-``"fundamental"`` or nil), ``model_matrix`` (3, 3) ``<f8`` or nil, ``inliers`` (M,) ``|b1`` or nil, ``model`` and
-``timings``. The service README (``service/README.md``) documents the requests.
+"total_ms"}``.
+
+A batch response is ``{"wire_version", "results": [item, ...]}``, one item per image in request order: the image's
+extract response, or ``{"error": {"status", "detail"}}`` when that image failed alone, ``status`` being the HTTP status
+it would have had in its own ``/extract`` request (400 undecodable, 413 too large, 415 unsupported format, 504 past the
+request's deadline, ...). :func:`decode_batch` gives an :class:`ExtractResult` or an :class:`ItemError` per image.
+
+A match response has ``keypoints0``, ``keypoints1``, ``image_size0``, ``image_size1``, ``matches`` (M, 2) ``<i8``
+index pairs into keypoints0/keypoints1, ``match_scores`` (M,) ``<f4`` cosine similarities, ``geometry``
+(``"homography"``, ``"fundamental"`` or nil), ``model_matrix`` (3, 3) ``<f8`` or nil, ``inliers`` (M,) ``|b1`` or nil,
+``model`` and ``timings``. The service README (``service/README.md``) documents the requests.
 """
 
 from __future__ import annotations
@@ -46,6 +52,10 @@ DTYPES: dict[str, np.dtype] = {
     "|b1": np.dtype("|b1"),
 }
 MAX_NDIM = 4
+#: Every integer the wire carries is bounded: each array dimension, and the product of an array's non-zero
+#: dimensions, is below this; ``image_size`` sides are below ``2**32``; ``wire_version`` must equal
+#: :data:`WIRE_VERSION`.
+MAX_DIM = 2**31
 
 
 class WireError(ValueError):
@@ -74,14 +84,18 @@ def decode_array(obj: Any, name: str = "array") -> np.ndarray:
     if not isinstance(obj, dict) or set(obj) != {"dtype", "shape", "data"}:
         raise WireError(f"{name} must be a map with exactly the keys dtype, shape and data")
     code, shape, data = obj["dtype"], obj["shape"], obj["data"]
-    if code not in DTYPES:
-        raise WireError(f"{name}.dtype must be one of {sorted(DTYPES)}, got {code!r}")
+    if not isinstance(code, str) or code not in DTYPES:
+        raise WireError(f"{name}.dtype must be one of {sorted(DTYPES)}, got {_short(code)}")
     if (
         not isinstance(shape, list | tuple)
         or len(shape) > MAX_NDIM
-        or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)
+        or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < MAX_DIM for s in shape)
+        or math.prod(s for s in shape if s) >= MAX_DIM
     ):
-        raise WireError(f"{name}.shape must be a list of at most {MAX_NDIM} non-negative ints, got {shape!r}")
+        raise WireError(
+            f"{name}.shape must be a list of at most {MAX_NDIM} ints in [0, 2**31) whose non-zero product is below "
+            f"2**31, got {_short(shape)}"
+        )
     dtype = DTYPES[code]
     count = math.prod(shape)
     if isinstance(data, bytes | bytearray | memoryview):
@@ -190,6 +204,34 @@ class ExtractResult:
 
 
 @dataclass
+class ItemError:
+    """One image of a ``POST /extract/batch`` that failed alone (the others have their results).
+
+    Attributes:
+        status: the HTTP status the image would have had in its own ``/extract`` request (400 undecodable, 413 too
+            large, 415 unsupported format, 504 past the request's deadline, ...).
+        detail: what went wrong, as the service says it.
+        index: the image's position in the request (-1 when unknown, e.g. before decoding).
+
+    It has no features: reading one (``item.keypoints``) raises an AttributeError that names the failure.
+    """
+
+    status: int
+    detail: str
+    index: int = -1
+
+    def __getattr__(self, name: str):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        raise AttributeError(
+            f"batch item {self.index} failed with {self.status}: {self.detail} (an ItemError has no {name!r})"
+        )
+
+    def __str__(self) -> str:
+        return f"item {self.index}: {self.status}: {self.detail}"
+
+
+@dataclass
 class MatchResult:
     """Matches between two images as the service returns them.
 
@@ -215,13 +257,22 @@ class MatchResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
+def _short(value: Any, limit: int = 80) -> str:
+    """``repr`` of a client's value, cut to ``limit`` characters (huge ints and long lists stay readable)."""
+    try:
+        text = repr(value)
+    except ValueError:  # an int beyond Python's digit limit for str()
+        return f"<{type(value).__name__} too large to show>"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _size(value: Any, name: str) -> tuple[int, int]:
     if (
         not isinstance(value, list | tuple)
         or len(value) != 2
         or not all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 2**32 for v in value)
     ):
-        raise WireError(f"{name} must be [width, height] as two ints in [0, 2**32), got {value!r}")
+        raise WireError(f"{name} must be [width, height] as two ints in [0, 2**32), got {_short(value)}")
     return int(value[0]), int(value[1])
 
 
@@ -249,7 +300,7 @@ def extract_from_obj(obj: Any, name: str = "features") -> ExtractResult:
     obj = _map(obj, name)
     version = obj.get("wire_version", WIRE_VERSION)
     if version != WIRE_VERSION:
-        raise WireError(f"{name}: wire_version {version!r} is not supported (this side speaks {WIRE_VERSION})")
+        raise WireError(f"{name}: wire_version {_short(version)} is not supported (this side speaks {WIRE_VERSION})")
     for key in ("keypoints", "descriptors"):
         if key not in obj:
             raise WireError(f"{name} lacks {key!r}")
@@ -280,17 +331,41 @@ def decode_extract(body: bytes, fmt: str = MSGPACK) -> ExtractResult:
     return extract_from_obj(loads(body, fmt))
 
 
-def encode_batch(results: list[ExtractResult], fmt: str = MSGPACK) -> bytes:
-    """Body of a ``POST /extract/batch`` response: results in request order."""
-    return dumps({"wire_version": WIRE_VERSION, "results": [extract_to_obj(r, fmt) for r in results]}, fmt)
+def _item_to_obj(item: ExtractResult | ItemError, fmt: str) -> dict[str, Any]:
+    if isinstance(item, ItemError):
+        return {"error": {"status": int(item.status), "detail": str(item.detail)}}
+    return extract_to_obj(item, fmt)
 
 
-def decode_batch(body: bytes, fmt: str = MSGPACK) -> list[ExtractResult]:
-    """Parse a ``POST /extract/batch`` response body."""
+def _item_from_obj(obj: Any, index: int) -> ExtractResult | ItemError:
+    name = f"results[{index}]"
+    if isinstance(obj, dict) and "error" in obj:
+        error = _map(obj["error"], f"{name}.error")
+        status, detail = error.get("status"), error.get("detail")
+        if not isinstance(status, int) or isinstance(status, bool) or not 400 <= status <= 599:
+            raise WireError(f"{name}.error.status must be an HTTP error status (400-599), got {status!r}")
+        if not isinstance(detail, str):
+            raise WireError(f"{name}.error.detail must be a string, got {type(detail).__name__}")
+        return ItemError(status, detail, index)
+    return extract_from_obj(obj, name)
+
+
+def encode_batch(results: list[ExtractResult | ItemError], fmt: str = MSGPACK) -> bytes:
+    """Body of a ``POST /extract/batch`` response: one result or :class:`ItemError` per image, in request order."""
+    return dumps({"wire_version": WIRE_VERSION, "results": [_item_to_obj(r, fmt) for r in results]}, fmt)
+
+
+def decode_batch(body: bytes, fmt: str = MSGPACK) -> list[ExtractResult | ItemError]:
+    """Parse a ``POST /extract/batch`` response body: per image, in request order, its :class:`ExtractResult` or
+    the :class:`ItemError` it failed with (``[r for r in results if isinstance(r, ItemError)]`` lists the failures;
+    reading ``keypoints`` of an error raises an AttributeError that quotes it)."""
     obj = _map(loads(body, fmt), "body")
+    version = obj.get("wire_version", WIRE_VERSION)
+    if version != WIRE_VERSION:
+        raise WireError(f"body: wire_version {_short(version)} is not supported (this side speaks {WIRE_VERSION})")
     if not isinstance(obj.get("results"), list):
         raise WireError("a batch response has a list under 'results'")
-    return [extract_from_obj(r, f"results[{i}]") for i, r in enumerate(obj["results"])]
+    return [_item_from_obj(r, i) for i, r in enumerate(obj["results"])]
 
 
 def encode_match(result: MatchResult, fmt: str = MSGPACK) -> bytes:

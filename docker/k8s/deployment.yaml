@@ -31,8 +31,10 @@ spec:
         prometheus.io/port: "8000"
         prometheus.io/path: /metrics
     spec:
-      # uvicorn drains in-flight requests for GLFEAT_REQUEST_TIMEOUT_S + 5 s after SIGTERM.
-      terminationGracePeriodSeconds: 45
+      # After SIGTERM the server answers /readyz with 503 for GLFEAT_SHUTDOWN_GRACE_S while it still serves (the
+      # readiness probe and the endpoint updates take the pod out of the Service meanwhile; no preStop sleep), then
+      # drains in-flight requests for up to GLFEAT_REQUEST_TIMEOUT_S + 5 s: 10 + 30 + 5 s, and a margin.
+      terminationGracePeriodSeconds: 55
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001
@@ -71,6 +73,8 @@ spec:
               value: "4"
             - name: GLFEAT_REQUEST_TIMEOUT_S
               value: "30"
+            - name: GLFEAT_SHUTDOWN_GRACE_S
+              value: "10"
             - name: GLFEAT_API_KEYS_FILE
               value: /etc/glfeat/keys/api-keys
             - name: GLFEAT_LOG_FORMAT
@@ -88,12 +92,12 @@ spec:
               port: http
             periodSeconds: 5
             failureThreshold: 36
-          readinessProbe:
+          readinessProbe:  # sees the 503 of a stopping pod within its grace period: 2 probes 2 s apart
             httpGet:
               path: /readyz
               port: http
-            periodSeconds: 5
-            timeoutSeconds: 3
+            periodSeconds: 2
+            timeoutSeconds: 2
             failureThreshold: 2
           livenessProbe:
             httpGet:

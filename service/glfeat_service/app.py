@@ -26,6 +26,7 @@ import glfeat
 from glfeat_contract import wire
 
 from . import auth, docs, errors, logs
+from .bodytime import BodyTimeMiddleware
 from .framing import FramingMiddleware
 from .metrics import MetricsMiddleware
 from .routers import extract, health, match
@@ -85,6 +86,7 @@ def create_app(settings: Settings | None = None, model: glfeat.GLFeat | None = N
     docs.install(app)
     # outermost first: metrics see every answer, including the body limit's 413
     app.add_middleware(errors.BodyLimitMiddleware, max_bytes=settings.max_bytes)
+    app.add_middleware(BodyTimeMiddleware, timeout_s=settings.body_timeout_s, min_rate=settings.min_body_rate)
     app.add_middleware(FramingMiddleware)  # ambiguous framing is a 400 before any Content-Length is trusted
     app.add_middleware(MetricsMiddleware, metrics=app.state.runtime.metrics)
     # outermost: CORS answers preflights before access checks, and every response (errors, preflights) has its id

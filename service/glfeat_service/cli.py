@@ -6,14 +6,21 @@ Every flag is optional; an unset flag keeps the ``GLFEAT_*`` environment value o
 from __future__ import annotations
 
 import argparse
+import asyncio
 import logging
+import signal
 import sys
 import types
 import typing
+from collections.abc import Callable
 from typing import Any, Literal
+
+import uvicorn
 
 from . import logs
 from .settings import Settings
+
+log = logging.getLogger("glfeat.service")
 
 
 def _flag_type(annotation: Any) -> tuple[Any, list | None]:
@@ -51,10 +58,102 @@ def parse_settings(argv: list[str] | None = None) -> Settings:
     return Settings(**vars(args))
 
 
-def serve(settings: Settings) -> int:
-    """Load the model, then run uvicorn until SIGINT/SIGTERM (in-flight requests finish first)."""
-    import uvicorn
+class DeviceError(ValueError):
+    """The ``device`` setting names a device this process cannot use; the message says which and why."""
 
+
+def check_device(device: str | None) -> None:
+    """Raise :class:`DeviceError` unless ``device`` (``cpu``, ``cuda`` or ``cuda:N``; None: automatic) is usable."""
+    if device is None:
+        return
+    import torch
+
+    flag = f"--device {device}"
+    try:
+        parsed = torch.device(device)
+    except (RuntimeError, ValueError):
+        parsed = None
+    if parsed is None or parsed.type not in ("cpu", "cuda"):
+        raise DeviceError(f"{flag}: unknown device; use cpu, cuda or cuda:N")
+    if parsed.type == "cpu":
+        return
+    if torch.version.cuda is None and getattr(torch.version, "hip", None) is None:
+        raise DeviceError(f"{flag}: this torch build has no CUDA support (torch {torch.__version__}); use --device cpu")
+    count = torch.cuda.device_count()
+    if count == 0:
+        raise DeviceError(
+            f"{flag}: no CUDA device is visible (torch {torch.__version__}, CUDA {torch.version.cuda}); "
+            "check the driver and CUDA_VISIBLE_DEVICES, or use --device cpu"
+        )
+    if parsed.index is not None and parsed.index >= count:
+        devices = "cuda:0" if count == 1 else f"cuda:0 to cuda:{count - 1}"
+        raise DeviceError(f"{flag}: there {'is' if count == 1 else 'are'} {count} CUDA device(s) ({devices})")
+
+
+class DrainingServer(uvicorn.Server):
+    """uvicorn's server with a grace period before its graceful shutdown.
+
+    The first SIGTERM or SIGINT calls ``on_drain`` (``/readyz`` turns 503) and keeps the port open, serving every
+    request, for ``grace_s`` seconds, so that load balancers and probes see the 503 and stop routing here. Then
+    uvicorn's shutdown runs: the port closes, in-flight requests finish (bounded by ``timeout_graceful_shutdown``),
+    the lifespan ends. A second signal during the grace period ends the grace at once; a SIGINT during the drain
+    cancels what is still running (uvicorn's forced exit). Signals are not re-raised after the shutdown, so the
+    process exits with status 0.
+    """
+
+    def __init__(self, config: uvicorn.Config, grace_s: float, on_drain: Callable[[], None]) -> None:
+        super().__init__(config)
+        self.grace_s = grace_s
+        self.on_drain = on_drain
+        self.draining = False
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._grace_timer: asyncio.TimerHandle | None = None
+
+    async def serve(self, sockets=None) -> None:
+        self._loop = asyncio.get_running_loop()
+        await super().serve(sockets)
+
+    def handle_exit(self, sig: int, frame: types.FrameType | None) -> None:
+        # a signal handler: set flags only; the logging and the drain callback run on the event loop
+        if self.should_exit:
+            if sig == signal.SIGINT:
+                self.force_exit = True
+            return
+        if self.draining or self.grace_s <= 0 or self._loop is None or not self.started:
+            self.should_exit = True
+            self._soon(self._stopping, sig)
+            return
+        self.draining = True
+        self._soon(self._begin_drain, sig)
+
+    def _soon(self, callback, *args) -> None:
+        if self._loop is not None and not self._loop.is_closed():
+            self._loop.call_soon_threadsafe(callback, *args)
+
+    def _begin_drain(self, sig: int) -> None:
+        self.on_drain()
+        if self.should_exit:  # a second signal came first
+            return
+        log.info(
+            "%s: /readyz answers 503; still serving for %.3g s, then draining in-flight requests",
+            signal.Signals(sig).name,
+            self.grace_s,
+        )
+        self._grace_timer = asyncio.get_running_loop().call_later(self.grace_s, self._end_grace)
+
+    def _end_grace(self) -> None:
+        self.should_exit = True
+
+    def _stopping(self, sig: int) -> None:
+        if self._grace_timer is not None:
+            self._grace_timer.cancel()
+        self.on_drain()
+        log.info("%s: no longer accepting connections; draining in-flight requests", signal.Signals(sig).name)
+
+
+def serve(settings: Settings) -> int:
+    """Load the model, then run uvicorn until SIGINT/SIGTERM: ``/readyz`` turns 503 for ``shutdown_grace_s`` while
+    requests are still served, then the port closes and in-flight requests finish. Returns 0 after that drain."""
     from glfeat.allocator import retain_freed_memory
 
     from .app import create_app
@@ -63,6 +162,11 @@ def serve(settings: Settings) -> int:
     from .quota import parse_rate_limit
     from .runtime import StartupError, load_model
 
+    try:
+        check_device(settings.device)  # a device torch cannot use: one line, before anything else is said or loaded
+    except DeviceError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     logs.configure(settings.log_level, settings.log_format)
     if settings.retain_freed_memory and retain_freed_memory():
         logging.getLogger("glfeat.service").info("malloc keeps freed memory (glfeat.allocator)")
@@ -92,7 +196,7 @@ def serve(settings: Settings) -> int:
         server_header=False,
         headers=[("Server", "glfeat")],  # no server name or version
     )
-    server = uvicorn.Server(config)
+    server = DrainingServer(config, grace_s=settings.shutdown_grace_s, on_drain=app.state.runtime.begin_drain)
     server.run()
     return 0 if server.started else 1
 
@@ -104,4 +208,8 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:  # pydantic's ValidationError is a ValueError
         print(f"error: invalid settings:\n{err}", file=sys.stderr)
         return 2
-    return serve(settings)
+    try:
+        return serve(settings)
+    except KeyboardInterrupt:  # Ctrl-C before the server took over the signals (e.g. while the model loads)
+        print("interrupted", file=sys.stderr)
+        return 130

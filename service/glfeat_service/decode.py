@@ -1,8 +1,17 @@
-"""Request bytes -> RGB pixels: content-type check, format sniffing, header-only size check, decoding.
+"""Request bytes -> RGB pixels -> network input: content-type check, format sniffing, header-only size checks,
+decoding, and a memory-lean resize.
 
 Every function here is synchronous and runs in the service's worker pool, never on the event loop or the inference
-thread. The size check reads only the image header (Pillow parses dimensions without decoding pixels), so a
-decompression bomb is refused before any pixel memory is allocated.
+thread. The size checks read only the image header (Pillow parses dimensions without decoding pixels), so a
+decompression bomb, and an image whose network input (after ``resize``) would exceed the batch pixel budget, is
+refused before any pixel memory is allocated.
+
+Memory: an image is decoded once into H x W x 3 uint8 (converted to RGB in place). :func:`prepare_image` then gives
+exactly what ``GLFeat.prepare`` gives, but a downscaling ``resize`` runs on strips of rows: each strip becomes float
+only while its rows are resized (horizontally by torch's own antialiased bilinear, vertically by the same filter's
+weights as a small matrix product), so the full-size float copy of the image (4 bytes per channel) never exists.
+JPEG is decoded at full size (no DCT-domain ``draft`` reduction): a reduced decode is a different image from the
+library's resize of the full decode.
 """
 
 from __future__ import annotations
@@ -13,7 +22,13 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import torch
+import torch.nn.functional as F
 from PIL import Image, UnidentifiedImageError
+
+from glfeat import inference as inf
+from glfeat.config import ExtractConfig
+from glfeat.model import PreparedImage
 
 #: Media types the service decodes, and Pillow's name of each format.
 SUPPORTED: dict[str, str] = {
@@ -130,11 +145,119 @@ def decode_pixels(data: bytes, kind: str, width: int, height: int) -> np.ndarray
     h, w = bgr.shape[:2]
     if {w, h} != {width, height}:  # the header said otherwise: refuse rather than trust either
         raise ImageError(400, f"decoded {w} x {h} pixels but the header says {width} x {height}")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=bgr)  # in place: no second full-size copy
 
 
-def decode_image(data: bytes, content_type: str | None, limits: Limits) -> np.ndarray:
-    """The whole step: declared type -> sniffed format -> header limits -> pixels (H x W x 3 uint8 RGB)."""
+def network_input_pixels(width: int, height: int, resize: int | None) -> int:
+    """Pixels of the padded network input of an image (either orientation gives the same count)."""
+    ph, pw = inf.padded_size(*inf.resized_size(height, width, resize))
+    return ph * pw
+
+
+def check_input_budget(width: int, height: int, resize: int | None, max_input_pixels: int) -> None:
+    """413 when the network input of a ``width`` x ``height`` image (after ``resize``) exceeds ``max_input_pixels``."""
+    ph, pw = inf.padded_size(*inf.resized_size(height, width, resize))
+    if ph * pw > max_input_pixels:
+        raise ImageError(
+            413,
+            f"network input of {pw} x {ph} pixels exceeds max_batch_pixels={max_input_pixels}; "
+            "ask for a smaller resize",
+        )
+
+
+def decode_image(
+    data: bytes,
+    content_type: str | None,
+    limits: Limits,
+    resize: int | None = None,
+    max_input_pixels: int | None = None,
+) -> np.ndarray:
+    """The whole step: declared type -> sniffed format -> header limits -> pixels (H x W x 3 uint8 RGB).
+
+    With ``max_input_pixels``, an image whose network input after ``resize`` would exceed it is refused (413) from
+    its header, before decoding.
+    """
     check_declared_type(content_type)
     kind, width, height = read_header(data, limits)
+    if max_input_pixels is not None:
+        check_input_budget(width, height, resize, max_input_pixels)
     return decode_pixels(data, kind, width, height)
+
+
+# ---------------------------------------------------------------------------------------------- lean resizing
+#: Output rows resized per step of :func:`resize_long_edge_uint8` (bounds the float working set).
+STRIP_ROWS = 64
+
+
+def aa_weights(in_size: int, out_size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Torch's antialiased bilinear weights for downscaling ``in_size`` -> ``out_size`` (``align_corners=False``).
+
+    Returns:
+        ``(first, weights)``: the first input index of each output sample (out_size,) and its normalised weights
+        (out_size, K), zero beyond each sample's support.
+    """
+    scale = in_size / out_size
+    support = scale  # bilinear: interp_size 2 -> support = 0.5 * 2 * scale when downscaling
+    centers = scale * (np.arange(out_size) + 0.5)
+    first = np.maximum((centers - support + 0.5).astype(np.int64), 0)
+    last = np.minimum((centers + support + 0.5).astype(np.int64), in_size)
+    k = int((last - first).max())
+    j = first[:, None] + np.arange(k)[None, :]
+    w = np.maximum(0.0, 1.0 - np.abs((j - centers[:, None] + 0.5) / scale))
+    w[j >= last[:, None]] = 0.0
+    w /= w.sum(axis=1, keepdims=True)
+    return first, w.astype(np.float32)
+
+
+def resize_long_edge_uint8(image: np.ndarray, long_edge: int | None) -> tuple[torch.Tensor, tuple[float, float]]:
+    """:func:`glfeat.inference.resize_long_edge` of an H x W x 3 uint8 image, without a full-size float copy.
+
+    Only downscaling (both sides shrink or stay) runs strip by strip; anything else goes through the library.
+    Returns the (3, h, w) float32 tensor in [0, 1] and the scale ``(sx, sy)`` from its pixels to the original's.
+    """
+    h, w = image.shape[:2]
+    nh, nw = inf.resized_size(h, w, long_edge)
+    if (nh, nw) == (h, w) or nh > h or nw > w:
+        return inf.resize_long_edge(inf.image_to_tensor(image), long_edge)
+    src = torch.from_numpy(image).permute(2, 0, 1)  # (3, H, W) uint8 view
+    out = torch.empty((3, nh, nw), dtype=torch.float32)
+    first, weights = aa_weights(h, nh) if nh != h else (np.arange(h), np.ones((h, 1), np.float32))
+    k = weights.shape[1]
+    for r0 in range(0, nh, STRIP_ROWS):
+        r1 = min(r0 + STRIP_ROWS, nh)
+        lo, hi = int(first[r0]), min(int(first[r1 - 1]) + k, h)
+        rows = src[:, lo:hi].float().div_(255.0)  # (3, rows, W): only the input rows this strip needs
+        if nw != w:
+            rows = F.interpolate(rows[None], size=(hi - lo, nw), mode="bilinear", align_corners=False, antialias=True)[
+                0
+            ]
+        if nh != h:
+            vw = torch.zeros((r1 - r0, hi - lo), dtype=torch.float32)  # vertical weights of this strip's rows
+            for i in range(r0, r1):
+                off = int(first[i]) - lo
+                n = min(k, hi - lo - off)
+                vw[i - r0, off : off + n] = torch.from_numpy(weights[i, :n])
+            out[:, r0:r1] = torch.matmul(vw, rows)  # (rows_out, rows_in) @ (3, rows_in, nw)
+        else:
+            out[:, r0:r1] = rows
+        del rows
+    return out.clamp_(0.0, 1.0), (w / nw, h / nh)
+
+
+def prepare_image(device: torch.device, image: np.ndarray, config: ExtractConfig) -> PreparedImage:
+    """``GLFeat.prepare`` (validate, resize, to ``device``) of an H x W x 3 uint8 RGB image, memory-lean."""
+    if not (isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3):
+        raise TypeError("prepare_image takes an H x W x 3 uint8 RGB array")
+    if image.shape[0] == 0 or image.shape[1] == 0:
+        raise ValueError(f"image is empty: {image.shape[0]} x {image.shape[1]} pixels")
+    size = (int(image.shape[1]), int(image.shape[0]))
+    tensor, scale = resize_long_edge_uint8(image, config.resize)
+    tensor = tensor.to(device)
+    if config.scales == (1.0,):
+        return PreparedImage(tensor, scale, size, config)
+    single = config.replace(scales=(1.0,))
+    parts = []
+    for s in config.scales:
+        t, (sx, sy) = inf.resize_by(tensor, s)
+        parts.append(PreparedImage(t, (scale[0] * sx, scale[1] * sy), size, single))
+    return PreparedImage(tensor, scale, size, config, tuple(parts))

@@ -5,6 +5,7 @@
 | --- | --- |
 | undecodable image or body (not msgpack / JSON), empty body, ambiguous framing, body cut off | 400 |
 | missing or unknown API key (a keys file is set) | 401 |
+| request body not complete within ``body_timeout_s`` or slower than ``min_body_rate`` (``Connection: close``) | 408 |
 | request body, image bytes or pixels over a limit (decompression bombs from the header) | 413 |
 | unsupported content type or image format | 415 |
 | bad or unknown parameter, malformed feature set | 422 |

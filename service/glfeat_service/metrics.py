@@ -70,6 +70,23 @@ class Metrics:
         self.batch_size = Histogram("glfeat_batch_size", "Images per network call", buckets=BATCH_BUCKETS, registry=r)
         self.queue_depth = Gauge("glfeat_queue_depth", "Images waiting for the inference thread", registry=r)
         self.in_flight = Gauge("glfeat_images_in_flight", "Images admitted and not yet answered", registry=r)
+        self.matches_in_flight = Gauge(
+            "glfeat_feature_matches_in_flight", "Feature-set /match requests admitted and not yet answered", registry=r
+        )
+        self.seconds_per_pixel = Gauge(
+            "glfeat_inference_seconds_per_pixel",
+            "Measured network time per network-input pixel (moving average; 0 before the first call)",
+            ["device"],
+            registry=r,
+        )
+        self.refused_late = Gauge(
+            "glfeat_images_refused_late",
+            "Images answered 504 without running: past or estimated past their deadline, or abandoned",
+            registry=r,
+        )
+        self.drain_rate = Gauge(
+            "glfeat_drain_images_per_second", "Images answered by the network per second, recent window", registry=r
+        )
         self.images = Counter("glfeat_images", "Images processed by the network", registry=r)  # glfeat_images_total
         self.keypoints = Histogram(
             "glfeat_keypoints_per_image", "Keypoints returned per image", buckets=KEYPOINT_BUCKETS, registry=r
@@ -83,14 +100,23 @@ class Metrics:
             "glfeat_requests_by_key", "HTTP requests answered, by API key id ('-': none)", ["key_id", "status"],
             registry=r,
         )  # fmt: skip
+        self.item_errors = Counter(
+            "glfeat_item_errors", "Images of a multi-image request that failed alone (the request answered 200), by "
+            "the status each would have had", ["endpoint", "status"], registry=r,
+        )  # fmt: skip
         self.quota_rejections = Counter(
             "glfeat_quota_rejections", "Requests refused by an API key's image quota", ["key_id"], registry=r
         )
 
-    def bind(self, batcher, device: torch.device) -> None:
-        """Read live values from the batcher (and the CUDA allocator) at scrape time."""
+    def bind(self, batcher, device: torch.device, match_slots=None) -> None:
+        """Read live values from the batcher, the feature-match places (and the CUDA allocator) at scrape time."""
         self.queue_depth.set_function(lambda: batcher.queue_depth)
         self.in_flight.set_function(lambda: batcher.admitted)
+        self.seconds_per_pixel.labels(str(device)).set_function(lambda: batcher.seconds_per_pixel or 0.0)
+        self.refused_late.set_function(lambda: batcher.refused_late)
+        self.drain_rate.set_function(lambda: batcher.drain_rate() or 0.0)
+        if match_slots is not None:
+            self.matches_in_flight.set_function(lambda: match_slots.held)
         if device.type == "cuda":
             self.device_memory.labels("allocated").set_function(lambda: torch.cuda.memory_allocated(device))
             self.device_memory.labels("reserved").set_function(lambda: torch.cuda.memory_reserved(device))
@@ -109,6 +135,11 @@ class Metrics:
         self.requests.labels(endpoint, str(status)).inc()
         self.request_duration.labels(endpoint).observe(seconds)
         self.requests_by_key.labels(key_id, str(status)).inc()
+
+    def observe_item_error(self, path: str, status: int) -> None:
+        """One image of a request that failed alone (``glfeat_item_errors_total``); the request itself is counted
+        by its own status."""
+        self.item_errors.labels(path if path in ENDPOINTS else "other", str(status)).inc()
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

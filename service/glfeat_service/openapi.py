@@ -52,6 +52,8 @@ REASONS: dict[int, str] = {
     400: "undecodable image (corrupt, truncated, unknown format), empty body, body that is not valid msgpack / JSON; "
     "ambiguous framing (Content-Length with Transfer-Encoding, several Content-Length values)",
     401: "missing or unknown API key (when the server has an API keys file)",
+    408: "the body did not arrive within body_timeout_s, or slower than min_body_rate bytes/s after the first 2 s; "
+    "the server closes the connection",
     413: "body over max_bytes; image over max_pixels or max_side (read from its header); network input over "
     "max_batch_pixels; too many images or keypoints",
     415: "content type or sniffed image format not supported",
@@ -67,10 +69,13 @@ GET_REASONS: dict[int, str] = {
     422: "an unknown query parameter (these endpoints take none)",
 }
 WWW_AUTHENTICATE = {"WWW-Authenticate": _header("the scheme to authenticate with: Bearer")}
-HEADERS: dict[int, dict[str, Any]] = {401: WWW_AUTHENTICATE, 429: RETRY_AFTER, 503: RETRY_AFTER}
+CONNECTION = {"Connection": _header("close: the server closes the connection after this answer")}
+HEADERS: dict[int, dict[str, Any]] = {401: WWW_AUTHENTICATE, 408: CONNECTION, 429: RETRY_AFTER, 503: RETRY_AFTER}
 
 #: The error statuses of /extract, /extract/batch and /match.
-IMAGE_ERRORS = (400, 401, 413, 415, 422, 429, 503, 504)
+IMAGE_ERRORS = (400, 401, 408, 413, 415, 422, 429, 503, 504)
+#: /extract/batch: a deadline that passes is an item error (504 inside a 200), not the request's status.
+BATCH_ERRORS = tuple(s for s in IMAGE_ERRORS if s != 504)
 #: The error statuses every endpoint without a body can answer.
 GET_ERRORS = (400, 413, 422)
 

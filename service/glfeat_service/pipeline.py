@@ -17,6 +17,8 @@ from glfeat.features import Features
 from glfeat.model import PreparedImage
 from glfeat_contract import wire
 
+from .decode import prepare_image
+
 #: One image validated, resized and on the model's device (``key``: its padded size, ``pixels``: padded pixels).
 Prepared = PreparedImage
 
@@ -28,7 +30,10 @@ def network_input_size(width: int, height: int, resize: int | None) -> tuple[int
 
 
 def prepare(model: glfeat.GLFeat, image: np.ndarray, config: ExtractConfig) -> Prepared:
-    """RGB pixels -> network input, the same steps as ``GLFeat.extract`` (validate, to device, resize)."""
+    """RGB pixels -> network input, the same steps as ``GLFeat.extract`` (validate, resize, to device); uint8 RGB
+    images take :func:`glfeat_service.decode.prepare_image` (no full-size float copy)."""
+    if isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3:
+        return prepare_image(model.device, image, config)
     return model.prepare(image, config)
 
 

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from starlette.requests import Request
 
 import glfeat
 from glfeat.config import ExtractConfig
@@ -20,8 +21,9 @@ from glfeat_contract import wire
 
 from . import pipeline
 from .auth import KeyStore
-from .batcher import Batcher, DeadlineExceeded
+from .batcher import Batcher, DeadlineExceeded, NotRunning, Overloaded, Slots
 from .decode import ImageError, Limits, decode_image
+from .errors import ServiceError
 from .metrics import Metrics
 from .quota import Quota
 from .settings import Settings
@@ -54,6 +56,21 @@ def load_model(settings: Settings) -> glfeat.GLFeat:
         ) from None
 
 
+async def shed_early(request: Request) -> None:
+    """Route dependency, listed first: 503 at once when the request's places are taken, before the other
+    dependencies (plain ``def`` ones each take a trip through the thread pool) and before the body is read. Takes no
+    place: the handler admits once the body is complete."""
+    runtime: Runtime = request.app.state.runtime
+    if runtime.batcher is None or not runtime.ready:
+        return  # the readiness dependency answers
+    base = (request.headers.get("content-type") or "").split(";", 1)[0].strip().lower()
+    if request.url.path == "/match" and base != "multipart/form-data":
+        if runtime.match_slots.full():
+            raise runtime.match_slots.refusal()
+        return
+    runtime.batcher.check(2 if request.url.path == "/match" else 1)
+
+
 class Runtime:
     """Everything one app holds: settings, model, worker pool, batcher, metrics and readiness."""
 
@@ -67,7 +84,10 @@ class Runtime:
         self.limits = Limits(settings.max_bytes, settings.max_pixels, settings.max_side)
         self.pool: ThreadPoolExecutor | None = None
         self.batcher: Batcher | None = None
+        # feature-set /match requests: CPU work in the pool, admitted apart from the images
+        self.match_slots = Slots(settings.max_match_queue, "feature-set matches")
         self.state = "starting"  # starting -> warming up -> ready | failed: ... -> shutting down
+        self.draining = False  # stopping: /readyz answers 503 while requests are still served
         self.model_info: dict[str, Any] = {}
         self.inference_workers = 1
         self.network_batch_size: int | None = None
@@ -108,8 +128,9 @@ class Runtime:
             max_batch_pixels=s.max_batch_pixels,
             max_queue=s.max_queue,
             on_batch=self.metrics.observe_batch,
+            device=str(self.model.device),
         )
-        self.metrics.bind(self.batcher, self.model.device)
+        self.metrics.bind(self.batcher, self.model.device, self.match_slots)
         self.batcher.start()
         self.state = "warming up"
 
@@ -134,6 +155,11 @@ class Runtime:
         except Exception:
             self.state = "failed: the warm-up pass raised an error (see the service log)"
             log.exception("warm-up failed; /readyz stays 503")
+
+    def begin_drain(self) -> None:
+        """The process is stopping: ``/readyz`` answers 503 from now on; requests are still served."""
+        self.draining = True
+        self.metrics.ready.set(0)
 
     def shutdown(self) -> None:
         self.state = "shutting down"
@@ -168,7 +194,9 @@ class Runtime:
 
     def decode_and_prepare(self, data: bytes, content_type: str | None, config: ExtractConfig) -> pipeline.Prepared:
         """Worker-pool step: bytes -> pixels -> padded network input (all checks before the queue)."""
-        image = decode_image(data, content_type, self.limits)
+        image = decode_image(
+            data, content_type, self.limits, resize=config.resize, max_input_pixels=self.settings.max_batch_pixels
+        )
         w, h = pipeline.network_input_size(image.shape[1], image.shape[0], config.resize)
         if w * h > self.settings.max_batch_pixels:
             raise ImageError(
@@ -189,15 +217,37 @@ class Runtime:
         return pipeline.predict(self.model, items, self.inference_workers, self.network_batch_size)
 
     async def extract_all(
-        self, images: list[tuple[bytes, str | None]], config: ExtractConfig, deadline: float, label: str
-    ) -> list[tuple[glfeat.Features, dict[str, float]]]:
-        """Several images at once (batched with each other and with other requests), results in order. The first
-        failure is raised, its message prefixed by ``label.format(index)``."""
+        self,
+        images: list[tuple[bytes, str | None]],
+        config: ExtractConfig,
+        deadline: float,
+        label: str,
+        per_item: bool = False,
+    ) -> list[tuple[glfeat.Features, dict[str, float]] | wire.ItemError]:
+        """Several images at once (batched with each other and with other requests), results in order.
+
+        The first failure is raised, its message prefixed by ``label.format(index)``; with ``per_item``, each
+        failure takes its image's place instead, as a :class:`wire.ItemError` with the status that image alone would
+        have had (its index apart from the message)."""
         outcomes = await asyncio.gather(
             *(self.extract(data, ctype, config, deadline) for data, ctype in images), return_exceptions=True
         )
+
+        def item_error(exc: Exception, index: int) -> wire.ItemError:
+            if isinstance(exc, ImageError | ServiceError):
+                return wire.ItemError(exc.status, exc.detail, index)
+            if isinstance(exc, DeadlineExceeded):
+                return wire.ItemError(504, str(exc), index)
+            if isinstance(exc, Overloaded | NotRunning):
+                return wire.ItemError(503, str(exc), index)
+            log.error("image %d of a batch failed", index, exc_info=exc)  # a fault of the service: traceback to the log
+            return wire.ItemError(500, "internal server error", index)
+
         for i, outcome in enumerate(outcomes):
             if isinstance(outcome, BaseException):
+                if per_item and isinstance(outcome, Exception):
+                    outcomes[i] = item_error(outcome, i)
+                    continue
                 if hasattr(outcome, "detail"):
                     outcome.detail = f"{label.format(i)}: {outcome.detail}"
                 raise outcome

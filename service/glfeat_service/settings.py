@@ -60,15 +60,33 @@ class Settings(BaseSettings):
     max_batch_pixels: int = Field(16_000_000, ge=1, description="most network-input pixels (padded) in one batch")
     max_queue: int = Field(64, ge=1, description="most images admitted at once (decoding, queued or running)")
     decode_workers: int = Field(2, ge=1, le=64, description="threads that decode, pre-process and encode")
+    max_match_queue: int = Field(
+        8, ge=1, description="most feature-set /match requests admitted at once (CPU work, apart from the images)"
+    )
 
     # --- limits
     request_timeout_s: float = Field(30.0, gt=0.0, description="deadline of a request from arrival (504 after)")
+    shutdown_grace_s: float = Field(
+        5.0,
+        ge=0.0,
+        le=3600.0,
+        description="after SIGTERM/SIGINT, seconds of /readyz 503 while requests are still accepted and served, "
+        "before the port closes and in-flight requests drain (0: close at once)",
+    )
     max_bytes: int = Field(32 * MiB, ge=1, description="largest request body (413 above)")
     max_pixels: int = Field(40_000_000, ge=1, description="largest image width*height, read from the header (413)")
     max_side: int = Field(16_384, ge=1, description="largest image width or height (413)")
     max_batch_images: int = Field(32, ge=1, description="most images in one /extract/batch request (413)")
     max_keypoints_limit: int = Field(20_000, ge=1, description="largest max_keypoints a request may ask for")
     max_match_features: int = Field(10_000, ge=1, description="most keypoints per feature set sent to /match")
+    body_timeout_s: float = Field(
+        20.0, gt=0.0, description="the whole request body must arrive within this many seconds of the request (408)"
+    )
+    min_body_rate: float = Field(
+        16_384.0,
+        ge=0.0,
+        description="slowest average body upload in bytes/s, enforced after the first 2 s (408; 0: no rate bound)",
+    )
 
     # --- access
     api_keys_file: str | None = Field(

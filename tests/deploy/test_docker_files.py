@@ -687,7 +687,8 @@ def test_compose_replicas_devices_and_monitoring():
         assert "GLFEAT_WEIGHTS" in svc["environment"] and "GLFEAT_HOST" not in svc["environment"]
         grace = int(svc["stop_grace_period"].rstrip("s"))
         timeout = int(re.search(r":-(\d+)", svc["environment"]["GLFEAT_REQUEST_TIMEOUT_S"]).group(1))
-        assert grace > timeout + 5, "docker must wait for uvicorn's graceful drain"
+        ready_503 = float(re.search(r":-([\d.]+)", svc["environment"]["GLFEAT_SHUTDOWN_GRACE_S"]).group(1))
+        assert grace > ready_503 + timeout + 5, "docker must wait for the 503 period and uvicorn's graceful drain"
 
     # Prometheus scrapes every replica service by its DNS name, and mounts the folder with the rules.
     prom = yaml.safe_load((DOCKER / "prometheus" / "prometheus.yml").read_text())
@@ -932,7 +933,11 @@ def test_kubernetes_manifests():
     assert container["livenessProbe"]["httpGet"]["path"] == "/healthz"
     env = {e["name"]: e["value"] for e in container["env"]}
     assert env["GLFEAT_DEVICE"] == "cuda"
-    assert pod["terminationGracePeriodSeconds"] > float(env["GLFEAT_REQUEST_TIMEOUT_S"]) + 5
+    ready_503 = float(env["GLFEAT_SHUTDOWN_GRACE_S"])
+    assert pod["terminationGracePeriodSeconds"] > ready_503 + float(env["GLFEAT_REQUEST_TIMEOUT_S"]) + 5
+    probe = container["readinessProbe"]
+    assert probe["periodSeconds"] * probe["failureThreshold"] + probe["timeoutSeconds"] < ready_503, "sees the 503"
+    assert "lifecycle" not in container, "no preStop sleep: the server's own grace period covers it"
     assert pod["securityContext"]["runAsNonRoot"] is True and pod["securityContext"]["runAsUser"] == CONTAINER_UID
     assert container["securityContext"]["readOnlyRootFilesystem"] is True
     assert {m["mountPath"] for m in container["volumeMounts"]} == {"/tmp", "/etc/glfeat/keys"}

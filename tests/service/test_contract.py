@@ -99,7 +99,6 @@ def _bad_inputs(s: Sweep, c) -> None:
     s.send(c, "POST", "/extract", content=b"\xff\xd8\xff\xe0" + b"\x00" * 40, headers={"content-type": "image/jpeg"})
     s.send(c, "POST", "/extract", content=png, headers={**PNG, **AMBIGUOUS})
     s.send(c, "POST", "/extract/batch", content=b"\xc1\xc1", headers=MSGPACK)
-    s.send(c, "POST", "/extract/batch", content=wire.encode_images([png, b"junk"]), headers=MSGPACK)
     s.send(c, "POST", "/match", content=b"{", headers={"content-type": wire.JSON})
     s.send(c, "POST", "/match", content=b'{"features0": NaN}', headers={"content-type": wire.JSON})
     # 413
@@ -164,6 +163,11 @@ def sweep(model, tmp_path_factory) -> Sweep:
         s.one_of_each(c)
         s.send(c, "GET", "/info")
         s.send(c, "GET", "/metrics")
+
+    # 408: every body must arrive at once (the endpoints without a body never read one)
+    with serve(Settings(max_delay_ms=1.0, body_timeout_s=1e-9), model=model) as c:
+        s.one_of_each(c)
+        s.send(c, "POST", "/match", content=s.features, headers=MSGPACK)
 
     # 429: one image a minute; the first request spends it
     with serve(Settings(max_delay_ms=1.0, rate_limit="1/minute"), model=model) as c:

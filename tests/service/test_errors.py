@@ -110,10 +110,14 @@ def test_malformed_msgpack_bodies_are_400(client):
     assert _status(client, "/match", content=b"{", headers={"content-type": wire.JSON})[0] == 400
 
 
-def test_bad_image_in_a_batch_names_its_index(client, png):
+def test_bad_image_in_a_batch_is_an_item_error_the_others_succeed(client, png):
     body = wire.encode_images([png, b"junk", png])
-    status, detail = _status(client, "/extract/batch", content=body, headers={"content-type": wire.MSGPACK})
-    assert status == 400 and detail.startswith("image 1:")
+    r = client.post("/extract/batch", content=body, headers={"content-type": wire.MSGPACK})
+    assert r.status_code == 200
+    items = wire.decode_batch(r.content)
+    assert isinstance(items[1], wire.ItemError) and items[1].status == 400 and items[1].index == 1
+    assert "junk" not in items[1].detail and items[1].detail
+    assert all(isinstance(items[i], wire.ExtractResult) for i in (0, 2))
 
 
 # --------------------------------------------------------------------------------------------------------- 413

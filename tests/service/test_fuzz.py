@@ -1,19 +1,27 @@
-"""A bounded fuzzing pass over the API from its OpenAPI schema (schemathesis): no input may cause a 5xx."""
+"""Bounded fuzzing passes over the API: from its OpenAPI schema (schemathesis), and mutated bodies (hypothesis) for
+the ``/extract`` decoder and the ``/match`` feature-set parser. No input may cause a 5xx, and no request may take
+longer than the service's own request timeout (a hang). ``-m slow`` runs the mutation passes with many more
+examples."""
 
 from __future__ import annotations
 
+import random
+import time
+
 import pytest
+from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import strategies as st
+
+from glfeat_service import Settings, create_app
+
+from . import _mutations as mut
+from .conftest import encode, make_image, seeded_model, serve, wait_ready
 
 schemathesis = pytest.importorskip("schemathesis")
 
-from hypothesis import HealthCheck, Phase, settings  # noqa: E402
 from schemathesis.checks import not_a_server_error  # noqa: E402
 from schemathesis.python import asgi  # noqa: E402
 from schemathesis.transport.serialization import serialize_binary  # noqa: E402
-
-from glfeat_service import Settings, create_app  # noqa: E402
-
-from .conftest import seeded_model, wait_ready  # noqa: E402
 
 
 @schemathesis.serializer("image/bmp", "image/tiff", "application/msgpack")
@@ -43,3 +51,108 @@ def test_no_server_errors(case):
     with asgi.get_client(APP) as client:
         wait_ready(client)
     case.call_and_validate(checks=[not_a_server_error])
+
+
+# --------------------------------------------------------------------------------------------- mutated bodies
+FUZZ_SETTINGS = Settings(
+    max_delay_ms=0.0, max_bytes=256_000, max_pixels=300_000, max_side=4_000, max_keypoints_limit=500,
+    max_match_features=500, request_timeout_s=20.0,
+)  # fmt: skip
+SEEDS = [encode(make_image(96, 64, seed=1), ".jpg"), encode(make_image(80, 72, seed=2), ".png")]
+
+
+@pytest.fixture(scope="module")
+def fuzz_client():
+    with serve(FUZZ_SETTINGS) as client:
+        yield client
+
+
+def _post(client, path: str, body: bytes, content_type: str, accept: str | None = None) -> int:
+    headers = {"content-type": content_type} if content_type else {}
+    if accept:
+        headers["accept"] = accept
+    start = time.monotonic()
+    status = client.post(path, content=body, headers=headers).status_code
+    took = time.monotonic() - start
+    assert status < 500, (path, content_type, body[:200])
+    assert took < FUZZ_SETTINGS.request_timeout_s, f"a request took {took:.1f} s (hang)"
+    return status
+
+
+def _extract_case(client, seed: int) -> None:
+    rng = random.Random(seed)
+    body = mut.mutate_image(rng, rng.choice(SEEDS))
+    content_type = rng.choice(mut.CONTENT_TYPES)
+    query = rng.choice(["", "?resize=64", "?resize=5000", "?max_keypoints=3", "?descriptor_dtype=float16"])
+    _post(client, "/extract" + query, body, content_type)
+
+
+def _match_case(client, seed: int) -> None:
+    rng = random.Random(seed)
+    fmt = rng.choice(["msgpack", "json"])
+    content_type = "application/msgpack" if fmt == "msgpack" else "application/json"
+    query = rng.choice(["", "", "?geometry=homography", "?ratio=0.9&min_similarity=0.1", "?geometry=fundamental"])
+    status = _post(client, "/match" + query, mut.match_body(rng, fmt), content_type)
+    assert status in (200, 400, 413, 422), status
+    if rng.random() < 0.3:  # the JSON answer too: scores and matrices must be finite there
+        _post(client, "/match" + query, mut.match_body(random.Random(seed), fmt), content_type, "application/json")
+
+
+FAST = settings(max_examples=60, deadline=30_000, derandomize=True, suppress_health_check=list(HealthCheck))
+LONG = settings(max_examples=1500, deadline=30_000, suppress_health_check=list(HealthCheck))
+
+
+@FAST
+@given(seed=st.integers(0, 2**32 - 1))
+def test_mutated_images_never_5xx(fuzz_client, seed):
+    _extract_case(fuzz_client, seed)
+
+
+@FAST
+@given(seed=st.integers(0, 2**32 - 1))
+def test_mutated_feature_sets_never_5xx(fuzz_client, seed):
+    _match_case(fuzz_client, seed)
+
+
+@pytest.mark.slow
+@LONG
+@given(seed=st.integers(0, 2**32 - 1))
+def test_mutated_images_never_5xx_long(fuzz_client, seed):
+    _extract_case(fuzz_client, seed)
+
+
+@pytest.mark.slow
+@LONG
+@given(seed=st.integers(0, 2**32 - 1))
+def test_mutated_feature_sets_never_5xx_long(fuzz_client, seed):
+    _match_case(fuzz_client, seed)
+
+
+def _features(n: int = 4, desc=None, **over) -> dict:
+    import numpy as np
+
+    kp = {"dtype": "<f4", "shape": [n, 2], "data": np.arange(2 * n, dtype=float).reshape(n, 2).tolist()}
+    d = np.eye(n, 8) if desc is None else desc
+    return {"keypoints": kp, "descriptors": {"dtype": "<f4", "shape": list(d.shape), "data": d.tolist()}, **over}
+
+
+@pytest.mark.parametrize(
+    ("f0", "accept", "needle"),
+    [
+        (_features(image_size=[2**64, 1]), None, "image_size"),
+        (_features(desc=__import__("numpy").full((4, 8), 3e38)), "application/json", "unit L2 norm"),
+        (_features(desc=__import__("numpy").zeros((4, 8))), None, "4 of 4 rows"),
+        (_features(desc=2 * __import__("numpy").eye(4, 8)), "application/json", "features0.descriptors"),
+        (_features(keypoints={"dtype": "<f8", "shape": [4, 2], "data": [[1e300, 1]] * 4}), None, "keypoints"),
+        (_features(keypoints={"dtype": "<f4", "shape": [0, 2**40], "data": []}), None, "shape"),
+        (_features(descriptors={"dtype": ["<f4"], "shape": [4, 8], "data": []}), None, "dtype"),
+    ],
+)
+def test_out_of_range_feature_sets_are_422(fuzz_client, f0, accept, needle):
+    import json
+
+    body = json.dumps({"features0": f0, "features1": _features()}).encode()
+    headers = {"content-type": "application/json", **({"accept": accept} if accept else {})}
+    r = fuzz_client.post("/match", content=body, headers=headers)
+    assert r.status_code == 422, r.text
+    assert needle in r.text and r.json()["status"] == 422

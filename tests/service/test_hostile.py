@@ -253,7 +253,7 @@ CASES: list[tuple[str, set[int], tuple]] = [
     ("batch-bin-4g", {400}, batch(b"\x91\xc6\xff\xff\xff\xff" + b"\x00" * 10)),
     ("batch-array-4g", {400}, batch(b"\xdd\xff\xff\xff\xff")),
     ("batch-too-many", {413}, batch(wire.encode_images([PNG_BYTES] * 4))),
-    ("batch-one-cut", {400}, batch(wire.encode_images([PNG_BYTES, PNG_BYTES[:50]]))),
+    ("batch-one-cut", {200}, batch(wire.encode_images([PNG_BYTES, PNG_BYTES[:50]]))),  # an item error
     ("batch-empty", {422}, batch(msgpack.packb([]))),
     ("batch-json", {415}, batch(b"[]", wire.JSON)),
     ("batch-no-type", {415}, call("POST", "/extract/batch", content=b"\x90")),

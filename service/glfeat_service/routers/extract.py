@@ -23,7 +23,7 @@ from ..deps import (
     read_upload,
 )
 from ..errors import ServiceError, bad_parameter
-from ..runtime import Runtime
+from ..runtime import Runtime, shed_early
 
 router = APIRouter(tags=["extract"])
 
@@ -42,7 +42,7 @@ def _respond(body: bytes, fmt: str) -> Response:
         *openapi.IMAGE_ERRORS,
         ok=openapi.binary_ok("extract result (wire format: keypoints, scores, descriptors, image_size, ...)"),
     ),
-    dependencies=[Depends(only_query(*EXTRACT_PARAMS))],
+    dependencies=[Depends(shed_early), Depends(only_query(*EXTRACT_PARAMS))],
 )
 async def extract(
     request: Request, runtime: ReadyRuntime, options: ExtractQuery, fmt: ResponseFormat, until: Deadline
@@ -53,8 +53,9 @@ async def extract(
     """
     start = time.monotonic()
     config = extract_config(options, runtime)
-    with runtime.batcher.admit(1):
-        data, content_type = await read_single_image(request, runtime)
+    runtime.batcher.check(1)  # shed at once when full, before reading the body
+    data, content_type = await read_single_image(request, runtime)
+    with runtime.batcher.admit(1):  # a place only for a complete body
         runtime.quota.charge(request, 1)
         features, timings = await runtime.extract(data, content_type, config, until)
         timings["total_ms"] = (time.monotonic() - start) * 1e3
@@ -96,10 +97,12 @@ def _check_batch_type(content_type: str | None) -> None:
     summary="Keypoints and descriptors of several images, results in order",
     openapi_extra=openapi.BATCH_BODY,
     responses=openapi.responses(
-        *openapi.IMAGE_ERRORS,
-        ok=openapi.binary_ok("batch result: {wire_version, results: [extract result, ...]}"),
+        *openapi.BATCH_ERRORS,
+        ok=openapi.binary_ok(
+            "batch result: {wire_version, results: [extract result or {error: {status, detail}}, ...]}"
+        ),
     ),
-    dependencies=[Depends(only_query(*EXTRACT_PARAMS))],
+    dependencies=[Depends(shed_early), Depends(only_query(*EXTRACT_PARAMS))],
 )
 async def extract_batch(
     request: Request, runtime: ReadyRuntime, options: ExtractQuery, fmt: ResponseFormat, until: Deadline
@@ -107,23 +110,30 @@ async def extract_batch(
     """Several images: a msgpack list of encoded image files, or multipart file parts (any field names, in order).
 
     The same options apply to every image; the images are batched with each other and with concurrent requests.
-    A bad image fails the request (its index is in the message).
+    The answer holds one item per image, in order: its result, or ``{"error": {"status", "detail"}}`` when that
+    image failed alone (undecodable, too large, past the deadline, ...), with the status its own ``/extract``
+    would have had. The request fails as a whole only for what concerns all of it (body, query, key, quota, load).
     """
     start = time.monotonic()
     config = extract_config(options, runtime)
     _check_batch_type(request.headers.get("content-type"))
-    with runtime.batcher.admit(1):  # one place while reading; the images themselves are admitted below
-        images = await _read_batch(request, runtime)
+    runtime.batcher.check(1)  # shed at once when full, before reading the body
+    images = await _read_batch(request, runtime)  # places only for complete bodies, below
     if not images:
         raise bad_parameter("images", "the batch holds no image", "body")
     runtime.quota.charge(request, len(images))
     with runtime.batcher.admit(len(images)):
-        outcomes = await runtime.extract_all(images, config, until, label="image {}")
+        outcomes = await runtime.extract_all(images, config, until, label="image {}", per_item=True)
         total_ms = (time.monotonic() - start) * 1e3
         dtype = descriptor_dtype(options)
-        results = [
-            pipeline.to_result(features, dtype, runtime.model_info, {**timings, "total_ms": total_ms})
-            for features, timings in outcomes
-        ]
-        body = await runtime.in_pool(wire.encode_batch, results, fmt, deadline=until)
+        results = []
+        for outcome in outcomes:
+            if isinstance(outcome, wire.ItemError):
+                runtime.metrics.observe_item_error("/extract/batch", outcome.status)
+                results.append(outcome)
+                continue
+            features, timings = outcome
+            results.append(pipeline.to_result(features, dtype, runtime.model_info, {**timings, "total_ms": total_ms}))
+        # the results are there: encoding them gets a moment even when items already ran into the deadline
+        body = await runtime.in_pool(wire.encode_batch, results, fmt, deadline=max(until, time.monotonic() + 5.0))
     return _respond(body, fmt)

@@ -1,4 +1,5 @@
-"""``GET /healthz`` (alive), ``GET /readyz`` (weights loaded and warmed up), ``GET /info``, ``GET /metrics``."""
+"""``GET /healthz`` (alive), ``GET /readyz`` (weights loaded and warmed up, and not stopping), ``GET /info``,
+``GET /metrics``."""
 
 from __future__ import annotations
 
@@ -26,10 +27,14 @@ async def healthz() -> dict:
 
 @router.get(
     "/readyz",
-    summary="Readiness: weights loaded and a warm-up pass done (503 before, with Retry-After)",
+    summary="Readiness: weights loaded and a warm-up pass done (503 before, with Retry-After, and once the process "
+    "is stopping)",
     responses=openapi.readiness_responses(),
 )
 async def readyz(runtime: RuntimeDep):
+    """503 ``{"status": "shutting down"}`` from the stop signal on, while other requests are still served."""
+    if runtime.draining:
+        return JSONResponse({"status": "shutting down"}, status_code=503)
     if runtime.ready:
         return {"status": "ready"}
     return JSONResponse({"status": runtime.state}, status_code=503, headers={"Retry-After": "1"})

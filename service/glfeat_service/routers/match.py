@@ -3,6 +3,7 @@ optional ratio test and similarity floor, optional RANSAC verification (``glfeat
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import numpy as np
@@ -27,7 +28,7 @@ from ..deps import (
     read_upload,
 )
 from ..errors import ServiceError, bad_parameter
-from ..runtime import Runtime
+from ..runtime import Runtime, shed_early
 
 router = APIRouter(tags=["match"])
 
@@ -35,7 +36,16 @@ RANSAC_THRESHOLD = specs(MatchOptions)["ransac_threshold"][1].default
 FLOAT_DTYPES = (np.float16, np.float32, np.float64)
 
 
+#: Largest |coordinate| of a keypoint sent to /match (pixels; image sides are below 2**32 on the wire too).
+MAX_COORDINATE = 2.0**32
+#: Descriptors sent to /match must have unit L2 norm within this tolerance, per row: ``|norm - 1| <= tol``.
+NORM_TOLERANCE = {np.dtype(np.float16): 2e-2, np.dtype(np.float32): 1e-2, np.dtype(np.float64): 1e-2}
+
+
 def _check_features(f: wire.ExtractResult, name: str, limit: int) -> None:
+    """422 (413 for too many keypoints) unless ``f`` is a feature set the matcher can take as it is: float arrays,
+    finite keypoints within :data:`MAX_COORDINATE`, and descriptor rows of unit L2 norm (:data:`NORM_TOLERANCE`;
+    the server does not normalise them, so zero or scaled rows are refused)."""
     if len(f.keypoints) > limit:
         raise ServiceError(413, f"{name} has {len(f.keypoints)} keypoints; the limit is {limit}")
     if f.descriptors.dtype not in FLOAT_DTYPES:
@@ -44,6 +54,19 @@ def _check_features(f: wire.ExtractResult, name: str, limit: int) -> None:
         raise bad_parameter(name, f"{name}.keypoints must be float, got {f.keypoints.dtype}", "body")
     if not (np.isfinite(f.keypoints).all() and np.isfinite(f.descriptors).all()):
         raise bad_parameter(name, f"{name} holds NaN or infinite values", "body")
+    if f.keypoints.size and float(np.abs(f.keypoints).max()) > MAX_COORDINATE:
+        raise bad_parameter(name, f"{name}.keypoints has coordinates beyond +-2**32 pixels", "body")
+    if len(f.descriptors):
+        norms = np.linalg.norm(f.descriptors.astype(np.float64), axis=1)
+        tol = NORM_TOLERANCE[f.descriptors.dtype]
+        bad = np.flatnonzero(np.abs(norms - 1.0) > tol)
+        if bad.size:
+            raise bad_parameter(
+                name,
+                f"{name}.descriptors: {bad.size} of {len(norms)} rows do not have unit L2 norm (|norm - 1| > {tol}; "
+                f"first: row {int(bad[0])}, norm {float(norms[bad[0]]):.4g}); send normalised descriptors",
+                "body",
+            )
 
 
 def match_features(f0: wire.ExtractResult, f1: wire.ExtractResult, options: MatchOptions) -> wire.MatchResult:
@@ -62,6 +85,8 @@ def match_features(f0: wire.ExtractResult, f1: wire.ExtractResult, options: Matc
             kp0, kp1, matches, model=geometry, threshold=options.ransac_threshold or RANSAC_THRESHOLD
         )
         matrix, inliers = result.matrix, result.inliers
+        if matrix is not None and not np.isfinite(matrix).all():  # a degenerate estimate: no model
+            matrix, inliers = None, np.zeros_like(inliers)
     return wire.MatchResult(
         keypoints0=kp0,
         keypoints1=kp1,
@@ -75,16 +100,19 @@ def match_features(f0: wire.ExtractResult, f1: wire.ExtractResult, options: Matc
     )
 
 
-async def _extract_pair(request: Request, runtime: Runtime, options: ExtractOptions, until: float):
+async def _extract_pair(
+    request: Request, runtime: Runtime, options: ExtractOptions, until: float, held: contextlib.ExitStack
+):
     config = extract_config(options, runtime, max_keypoints_limit=runtime.settings.max_match_features)
-    with runtime.batcher.admit(2):
-        async with request.form(max_files=4, max_fields=8, max_part_size=runtime.settings.max_bytes) as form:
-            missing = [f for f in ("image0", "image1") if f not in form]
-            if missing:
-                raise bad_parameter(missing[0], f"multipart body lacks the file field(s) {missing}", "body")
-            parts = [await read_upload(form[f], f) for f in ("image0", "image1")]
-        runtime.quota.charge(request, 2)
-        (feat0, t0), (feat1, t1) = await runtime.extract_all(parts, config, until, label="image{}")
+    runtime.batcher.check(2)  # shed at once when full, before reading the body
+    async with request.form(max_files=4, max_fields=8, max_part_size=runtime.settings.max_bytes) as form:
+        missing = [f for f in ("image0", "image1") if f not in form]
+        if missing:
+            raise bad_parameter(missing[0], f"multipart body lacks the file field(s) {missing}", "body")
+        parts = [await read_upload(form[f], f) for f in ("image0", "image1")]
+    held.enter_context(runtime.batcher.admit(2))  # two images' places, kept until the match is answered
+    runtime.quota.charge(request, 2)
+    (feat0, t0), (feat1, t1) = await runtime.extract_all(parts, config, until, label="image{}")
     sets = [
         wire.ExtractResult(f.keypoints, f.scores, f.descriptors, tuple(f.image_size), {}, {}) for f in (feat0, feat1)
     ]
@@ -100,7 +128,7 @@ async def _extract_pair(request: Request, runtime: Runtime, options: ExtractOpti
         *openapi.IMAGE_ERRORS,
         ok=openapi.binary_ok("match result (keypoints0/1, matches, match_scores, geometry, model_matrix, inliers)"),
     ),
-    dependencies=[Depends(only_query(*PAIR_PARAMS, *MATCH_PARAMS))],
+    dependencies=[Depends(shed_early), Depends(only_query(*PAIR_PARAMS, *MATCH_PARAMS))],
 )
 async def match(
     request: Request,
@@ -116,18 +144,29 @@ async def match(
     start = time.monotonic()
     content_type = request.headers.get("content-type")
     base = (content_type or "").split(";", 1)[0].strip().lower()
-    if base == MULTIPART:
-        (f0, f1), timings = await _extract_pair(request, runtime, options, until)
-    elif (body_fmt := wire.format_of(content_type)) is not None:
-        with runtime.batcher.admit(1):
+    held = contextlib.ExitStack()  # the places of this request, given back on every way out
+    with held:
+        if base == MULTIPART:
+            (f0, f1), timings = await _extract_pair(request, runtime, options, until, held)
+        elif (body_fmt := wire.format_of(content_type)) is not None:
+            # feature sets: no inference, their own small budget of CPU work, apart from the image queue
+            if runtime.match_slots.full():
+                raise runtime.match_slots.refusal()
             body = await request.body()
+            held.enter_context(runtime.match_slots.take(1))
             f0, f1 = await runtime.in_pool(wire.decode_match_request, body, body_fmt, deadline=until)
-        runtime.quota.charge(request, 1)
-        timings = {}
-    else:
-        raise ServiceError(
-            415, f"send two images as {MULTIPART} or two feature sets as {wire.MSGPACK} / {wire.JSON}, not {base!r}"
-        )
+            runtime.quota.charge(request, 1)
+            timings = {}
+        else:
+            raise ServiceError(
+                415,
+                f"send two images as {MULTIPART} or two feature sets as {wire.MSGPACK} / {wire.JSON}, not {base!r}",
+            )
+        return await _match_and_respond(runtime, f0, f1, timings, match_opts, fmt, until, start)
+
+
+async def _match_and_respond(runtime: Runtime, f0, f1, timings: dict, match_opts: MatchOptions, fmt: str,
+                             until: float, start: float) -> Response:  # fmt: skip
     limit = runtime.settings.max_match_features
     _check_features(f0, "features0", limit)
     _check_features(f1, "features1", limit)
@@ -137,14 +176,13 @@ async def match(
             f"descriptor dimensions differ: {f0.descriptors.shape[1]} and {f1.descriptors.shape[1]}",
             "body",
         )
-    with runtime.batcher.admit(1):
-        t = time.monotonic()
-        result = await runtime.in_pool(match_features, f0, f1, match_opts, deadline=until)
-        result.model = runtime.model_info
-        result.timings = {
-            **timings,
-            "match_ms": (time.monotonic() - t) * 1e3,
-            "total_ms": (time.monotonic() - start) * 1e3,
-        }
-        body = await runtime.in_pool(wire.encode_match, result, fmt, deadline=until)
+    t = time.monotonic()
+    result = await runtime.in_pool(match_features, f0, f1, match_opts, deadline=until)
+    result.model = runtime.model_info
+    result.timings = {
+        **timings,
+        "match_ms": (time.monotonic() - t) * 1e3,
+        "total_ms": (time.monotonic() - start) * 1e3,
+    }
+    body = await runtime.in_pool(wire.encode_match, result, fmt, deadline=until)
     return Response(body, media_type=fmt, headers={"X-GLFeat-Wire-Version": str(wire.WIRE_VERSION)})
