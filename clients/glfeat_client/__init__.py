@@ -3,7 +3,8 @@
 * :class:`GLFeatClient` / :class:`AsyncGLFeatClient`: ``extract``, ``extract_batch``, ``extract_many`` (folders into
   an hloc ``features.h5``, resumable), ``match``, ``info``, ``health``; retries with backoff, several servers; an
   API key (``api_key=`` or ``$GLFEAT_API_KEY``) and a request id on every request.
-* ``wire``, ``ExtractResult``, ``MatchResult``, ``WireError``, ``ExtractOptions``, ``MatchOptions``: the wire contract
+* ``wire``, ``ExtractResult``, ``ItemError`` (an image of ``extract_batch`` that failed alone), ``MatchResult``,
+  ``WireError``, ``ExtractOptions``, ``MatchOptions``: the wire contract
   (:mod:`glfeat_contract`), which the service and the library import too.
 * :mod:`glfeat_client.hloc`: ``features.h5``, pairs files and ``matches.h5`` as hloc writes them.
 * :mod:`glfeat_client.sfm`: a COLMAP database and reconstruction with pycolmap (extra ``sfm``), and localization
@@ -25,6 +26,7 @@ _EXPORTS = {
     "ExtractResult": ("glfeat_contract.wire", "ExtractResult"),
     "MatchResult": ("glfeat_contract.wire", "MatchResult"),
     "WireError": ("glfeat_contract.wire", "WireError"),
+    "ItemError": ("glfeat_contract.wire", "ItemError"),
     "ExtractOptions": ("options", "ExtractOptions"),
     "MatchOptions": ("options", "MatchOptions"),
     "GLFeatClient": ("client", "GLFeatClient"),

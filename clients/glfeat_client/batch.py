@@ -22,7 +22,7 @@ from typing import Any, TypeVar
 
 from glfeat_contract import wire
 
-from .errors import ServiceError
+from .errors import ServiceError, error_for
 from .images import ImageSource, list_images
 from .options import ExtractOptions
 
@@ -124,9 +124,11 @@ class _Run:
         self.on_error, self.on_result = on_error, on_result
         self.results: dict[str, wire.ExtractResult] = {}
         self.writer = None
+        self._fresh = False  # the file is this run's own: removed again when the run stores nothing in it
         if out is not None:
             from .hloc import FeaturesWriter
 
+            self._fresh = overwrite or not Path(out).exists()
             self.writer = FeaturesWriter(out, options=options, overwrite=overwrite)
         done = set(self.writer.names) if self.writer is not None else set()
         self.todo = [(n, s) for n, s in jobs if n not in done]
@@ -140,6 +142,9 @@ class _Run:
         """Store the features of a finished request, or record why it failed (raised when that stops the run)."""
         name = job[0]
         exc = finished.exception()
+        if exc is None and isinstance(finished.result(), wire.ItemError):  # an image of a batch that failed alone
+            item = finished.result()
+            exc = error_for(item.status, item.detail)
         if exc is not None:
             reason = _per_image(exc)
             if reason is None or self.on_error == "raise":
@@ -161,6 +166,8 @@ class _Run:
         self.bar.close()
         if self.writer is not None:
             self.writer.close()
+            if self._fresh and not self.writer.names:  # nothing stored: leave no empty features file behind
+                self.writer.path.unlink(missing_ok=True)
 
     def value(self):
         if self.writer is None:

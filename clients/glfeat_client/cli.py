@@ -60,7 +60,21 @@ def _add_client_flags(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--timeout", type=float, default=60.0, help="seconds per request attempt")
     parser.add_argument(
-        "--retries", type=int, default=6, help="attempts per request (408/429/503/504/connection errors)"
+        "--retries", type=int, default=6, help="attempts per request on 408/429/502/503/504 and broken connections"
+    )
+    parser.add_argument(
+        "--give-up-unreachable",
+        type=float,
+        default=8.0,
+        metavar="S",
+        help="seconds to keep trying to connect while no server has answered yet (default 8)",
+    )
+    parser.add_argument(
+        "--give-up-down",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="seconds to wait out an outage of servers that answered before (default 60)",
     )
     parser.add_argument("--concurrency", type=int, help="requests in flight (default: fills every server's batcher)")
 
@@ -69,9 +83,12 @@ def _client(args):
     from .client import GLFeatClient, RetryPolicy
 
     urls = args.url or [os.environ.get("GLFEAT_URL", DEFAULT_URL)]
-    return GLFeatClient(
-        urls, timeout=args.timeout, retry=RetryPolicy(attempts=max(1, args.retries)), api_key=args.api_key
+    retry = RetryPolicy(
+        attempts=max(1, args.retries),
+        give_up_unreachable_s=max(0.0, args.give_up_unreachable),
+        give_up_down_s=max(0.0, args.give_up_down),
     )
+    return GLFeatClient(urls, timeout=args.timeout, retry=retry, api_key=args.api_key)
 
 
 def build_parser() -> argparse.ArgumentParser:

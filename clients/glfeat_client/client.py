@@ -4,7 +4,10 @@ Both speak the wire format of :mod:`glfeat_contract.wire`, spread requests over 
 servers behind no load balancer: each request goes to the reachable server with the fewest requests in flight), and
 retry with exponential backoff on 408/429/502/503/504 and on connection errors. A server that answers 429 or 503 with
 ``Retry-After`` is left alone for that long while the others take its requests; with nowhere else to go, the client
-waits that long. Errors are the classes of :mod:`glfeat_client.errors`.
+waits that long. A server that refuses connections is probed again about every second (each server on its own), so
+work resumes within a second of it coming back; a call gives up on connecting after ``give_up_unreachable_s`` (8 s)
+while no server has ever answered, after ``give_up_down_s`` (60 s) once one has. Errors are the classes of
+:mod:`glfeat_client.errors`.
 
 Every request carries ``Authorization: Bearer <key>`` when the client has an API key (``api_key=``, else
 ``$GLFEAT_API_KEY``) and ``X-Request-ID``: one uuid4 hex id per call, the same on each of its retries, which are told
@@ -82,14 +85,24 @@ class RetryPolicy:
     ``max_backoff_s``, +/- ``jitter`` of it), or the server's ``Retry-After`` if that is longer (at most
     ``max_retry_after_s``), unless another server is free at once.
 
+    A connection that could not be made (refused, connect timeout, unknown host) is retried by time instead: the
+    server is probed again after ``backoff_s``, doubling up to ``max_refused_backoff_s``, for as long as the call
+    has been unable to connect for less than ``give_up_unreachable_s`` (no server of the client has answered yet:
+    a wrong URL or a service not started fails fast) or ``give_up_down_s`` (an outage or restart of a server that
+    answered before). These attempts do not count against ``attempts``.
+
     Attributes:
-        attempts: requests sent at most for one call (1: no retry).
+        attempts: requests sent at most for one call on retryable answers and failures after connecting
+            (1: no retry at all, connection failures included).
         backoff_s: the first wait.
         max_backoff_s: the longest exponential wait.
         max_retry_after_s: the longest ``Retry-After`` honoured.
         jitter: relative random spread of each wait, so that many clients do not come back at once.
         statuses: HTTP statuses retried.
         retry_connection_errors: retry when no answer came (refused, reset, timeout).
+        max_refused_backoff_s: the longest wait before probing a server that could not be connected to.
+        give_up_unreachable_s: how long a call tries to connect while no server has ever answered.
+        give_up_down_s: how long a call tries to connect once some server of the client has answered.
     """
 
     attempts: int = 6
@@ -99,11 +112,17 @@ class RetryPolicy:
     jitter: float = 0.2
     statuses: frozenset[int] = RETRY_STATUSES
     retry_connection_errors: bool = True
+    max_refused_backoff_s: float = 1.0
+    give_up_unreachable_s: float = 8.0
+    give_up_down_s: float = 60.0
 
     def __post_init__(self):
         if isinstance(self.attempts, bool) or not isinstance(self.attempts, int) or self.attempts < 1:
             raise ValueError(f"attempts must be an int >= 1, got {self.attempts!r}")
-        for name in ("backoff_s", "max_backoff_s", "max_retry_after_s"):
+        for name in (
+            "backoff_s", "max_backoff_s", "max_retry_after_s", "max_refused_backoff_s", "give_up_unreachable_s",
+            "give_up_down_s",
+        ):  # fmt: skip
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if not 0 <= self.jitter < 1:
@@ -112,6 +131,10 @@ class RetryPolicy:
     def backoff(self, attempt: int, rng: random.Random) -> float:
         base = min(self.max_backoff_s, self.backoff_s * 2 ** (attempt - 1))
         return base * (1.0 + self.jitter * (2.0 * rng.random() - 1.0))
+
+    def connect_window(self, reached: bool) -> float:
+        """How long a call tries to connect: whether some server of the client has answered decides which limit."""
+        return self.give_up_down_s if reached else self.give_up_unreachable_s
 
 
 NO_RETRY = RetryPolicy(attempts=1)
@@ -123,19 +146,27 @@ class _Server:
     url: str
     in_flight: int = 0
     available_at: float = 0.0  # time.monotonic() before which it is left alone (Retry-After, connection failure)
-    failures: int = 0
+    failures: int = 0  # failed probes of the current outage (requests sent after the previous failure was seen)
     sent: int = 0
+    reached: bool = False  # it has answered at least once
+    down_since: float | None = None  # time.monotonic() of the first failure of the current outage
+    announced: bool = False  # the current outage was logged
+    failed_at: float = -1.0  # time.monotonic() of the latest failure
 
 
 class ServerPool:
     """The servers of a client and how busy each is; thread-safe (the async client shares the same code).
 
-    A request goes to the server with the fewest requests in flight among those available now (ties in turn). A
-    server that refused a connection is left alone for 0.5 s, doubling with each further failure up to 30 s; one
-    that answered 429 or 503 for as long as its ``Retry-After`` says.
+    A request goes to the server with the fewest requests in flight among those available now (ties in turn). Each
+    server keeps its own standing: one that could not be connected to is left alone for ``policy.backoff_s``,
+    doubling with each further failed probe up to ``policy.max_refused_backoff_s`` (a refused connection is cheap
+    to try again), and up to ``policy.max_backoff_s`` after other failures (reset, read timeout); one that
+    answered 429 or 503 for as long as its ``Retry-After`` says. Failures of requests that were already under way
+    when the server was seen failing do not count as further probes. The first failure of an outage logs one
+    warning (``cannot reach URL: ...; retrying for N s``), the first answer after it one info line.
     """
 
-    def __init__(self, urls: Sequence[str]):
+    def __init__(self, urls: Sequence[str], policy: RetryPolicy | None = None):
         if isinstance(urls, str):
             urls = [urls]
         cleaned = [u.rstrip("/") for u in urls]
@@ -147,8 +178,14 @@ class ServerPool:
         if len(set(cleaned)) != len(cleaned):
             raise ValueError(f"server URLs repeat: {cleaned}")
         self.servers = [_Server(u) for u in cleaned]
+        self.policy = policy or RetryPolicy()
         self._lock = threading.Lock()
         self._turn = 0
+
+    @property
+    def reached(self) -> bool:
+        """Whether any of the servers has answered (an HTTP answer, whatever its status) since this pool began."""
+        return any(s.reached for s in self.servers)
 
     @property
     def urls(self) -> list[str]:
@@ -180,17 +217,46 @@ class ServerPool:
             server.in_flight += 1
             server.sent += 1
 
-    def end(self, server: _Server, *, ok: bool = True, down: bool = False, retry_after: float | None = None):
+    def end(
+        self,
+        server: _Server,
+        *,
+        ok: bool = True,
+        down: bool = False,
+        retry_after: float | None = None,
+        refused: bool = False,
+        sent_at: float | None = None,
+        reason: str = "",
+        retrying: bool = True,
+    ):
+        """A request to ``server`` is over: ``down`` when no answer came (``refused``: no connection could be made;
+        ``sent_at``: when it was sent; ``reason``: the failure for the log; ``retrying``: whether its call tries
+        again), else it answered (``ok``: 2xx)."""
+        policy, notice = self.policy, None
         with self._lock:
             server.in_flight -= 1
             now = time.monotonic()
             if down:
-                server.failures += 1
-                server.available_at = now + min(30.0, 0.5 * 2 ** (server.failures - 1))
-            elif retry_after is not None:
-                server.available_at = max(server.available_at, now + retry_after)
-            elif ok:
-                server.failures = 0
+                if server.down_since is None:
+                    server.down_since = now
+                if retrying and not server.announced:
+                    server.announced = True
+                    window = policy.connect_window(any(s.reached for s in self.servers))
+                    notice = (server.url, reason or "no answer", window)
+                if sent_at is None or sent_at >= server.failed_at:  # a new probe, not one of a burst already seen
+                    server.failures += 1
+                server.failed_at = now
+                cap = policy.max_refused_backoff_s if refused else policy.max_backoff_s
+                wait = min(cap, policy.backoff_s * 2 ** (server.failures - 1))
+                server.available_at = max(server.available_at, now + wait)
+            elif sent_at is not None or ok or retry_after is not None:  # an HTTP answer
+                if server.down_since is not None:
+                    log.info("%s answers again after %.1f s", server.url, now - server.down_since)
+                server.reached, server.down_since, server.failures, server.announced = True, None, 0, False
+                if retry_after is not None:
+                    server.available_at = max(server.available_at, now + retry_after)
+        if notice is not None:
+            log.warning("cannot reach %s: %s; retrying for %g s", *notice)
 
 
 # ------------------------------------------------------------------------------------------------------ calls
@@ -341,13 +407,22 @@ def _extract_call(image: ImageSource, options: ExtractOptions) -> _Call:
 
 
 def _batch_call(images: Sequence[ImageSource], options: ExtractOptions) -> _Call:
-    """``POST /extract/batch`` of several images; the results in their order, as :func:`_extract_call`'s."""
+    """``POST /extract/batch`` of several images; per image in their order, its result as :func:`_extract_call`'s
+    or its :class:`wire.ItemError`."""
     uploads = [_prepare(im, options) for im in images]
     decode = _parse_with(wire.decode_batch)
+
+    def parse(response: httpx.Response) -> list[Features | wire.ItemError]:
+        items = decode(response)
+        if len(items) != len(uploads):
+            raise ResponseError(f"{response.request.url}: {len(items)} results for {len(uploads)} images")
+        pairs = zip(items, uploads, strict=True)
+        return [item if isinstance(item, wire.ItemError) else _finish(item, u) for item, u in pairs]
+
     return _Call(
         "POST",
         "/extract/batch",
-        lambda response: [_finish(f, u) for f, u in zip(decode(response), uploads, strict=True)],
+        parse,
         params=options.query(),
         content=wire.encode_images([u.data for u in uploads]),
         headers={"content-type": wire.MSGPACK, "accept": wire.MSGPACK},
@@ -429,6 +504,32 @@ def _concurrency_from(infos: list[dict | None]) -> int:
     return max(1, total)
 
 
+def _reason(exc: httpx.TransportError) -> str:
+    """A transport failure in a few words: ``connection refused``, ``connect timed out``, ... (no class names)."""
+    text = str(exc).strip()
+    if isinstance(exc, httpx.ConnectTimeout):
+        return "connect timed out"
+    if isinstance(exc, httpx.ConnectError):
+        lowered = text.lower()
+        if "refused" in lowered:
+            return "connection refused"
+        if "name or service not known" in lowered or "nodename nor servname" in lowered or "getaddrinfo" in lowered:
+            return "unknown host"
+        return f"cannot connect ({text})" if text else "cannot connect"
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def _unreachable_text(pool: ServerPool, server: _Server, reason: str, waited: float, retried: bool) -> str:
+    """The message of a call that gave up connecting."""
+    where = server.url if len(pool.servers) == 1 else "any of " + ", ".join(pool.urls)
+    text = f"cannot reach {where}: {reason}"
+    if retried:
+        text += f"; gave up after {waited:.1f} s"
+    if not pool.reached:
+        text += " (no server has answered yet: is the service running, and is the URL right?)"
+    return text
+
+
 # --------------------------------------------------------------------------------------------------- exchange
 @dataclass(frozen=True)
 class _Sleep:
@@ -470,6 +571,9 @@ class _Exchange:
         self.server: _Server | None = None  # the server of the attempt under way, once chosen
         self.in_flight = False  # its request was handed out and is not answered yet
         self.decided: _Sleep | _Done | None = None  # what the last answer calls for
+        self.sent_at = 0.0  # time.monotonic() when the request in flight was handed out
+        self.unreachable_since: float | None = None  # first connection failure since the last answer
+        self.retried = 0  # attempts that count against RetryPolicy.attempts (not connection failures)
 
     def next_step(self) -> _Sleep | _Send | _Done:
         if self.in_flight:
@@ -483,11 +587,16 @@ class _Exchange:
             if self.server_url is None:
                 self.server, wait = pool.choose()
             else:
-                self.server, wait = pool.get(self.server_url), 0.0
+                self.server = pool.get(self.server_url)
+                wait = self.server.available_at - time.monotonic() if self.attempt > 1 else 0.0
+            if wait > 0 and self.unreachable_since is not None:  # the last probe comes when the call would give up
+                end = self.unreachable_since + self.client.retry.connect_window(pool.reached)
+                wait = min(wait, max(0.0, end - time.monotonic()))
             if wait > 0:
                 return _Sleep(wait)
         pool.begin(self.server)
         self.in_flight = True
+        self.sent_at = time.monotonic()
         return _Send(self.client._request(self.call, self.server, self.request_id, self.attempt))
 
     def receive(self, answer: httpx.Response | httpx.TransportError) -> None:
@@ -496,15 +605,29 @@ class _Exchange:
         secret = self.client._api_key
         self.server, self.in_flight = None, False
         if isinstance(answer, httpx.TransportError):
-            pool.end(server, down=True)
-            error: GLFeatError = TransportError(
-                _scrub(f"{call.method} {server.url}{call.path}: {type(answer).__name__}: {answer}", secret)
-            )
+            refused = isinstance(answer, httpx.ConnectError | httpx.ConnectTimeout)
+            reason = _scrub(_reason(answer), secret)
+            retryable = policy.retry_connection_errors and call.retry and policy.attempts > 1
+            pool.end(server, down=True, refused=refused, sent_at=self.sent_at, reason=reason, retrying=retryable)
+            if refused:
+                now = time.monotonic()
+                self.unreachable_since = self.unreachable_since or now
+                waited, window = now - self.unreachable_since, policy.connect_window(pool.reached)
+                if retryable and waited < window - 1e-3:
+                    log.debug(
+                        "%s %s%s: %s on attempt %d, probing again (request id %s)",
+                        call.method, server.url, call.path, reason, self.attempt, self.request_id,
+                    )  # fmt: skip
+                    return  # the pool holds the server back a moment: that is the wait
+                error: GLFeatError = TransportError(_unreachable_text(pool, server, reason, waited, retryable))
+                error.request_id, error.attempts = self.request_id, self.attempt
+                raise error
+            error = TransportError(_scrub(f"{call.method} {server.url}{call.path}: {reason}", secret))
             error.request_id = self.request_id
-            retryable = policy.retry_connection_errors and call.retry
             what = type(answer).__name__
         elif answer.is_success:
-            pool.end(server, ok=True)
+            self.unreachable_since = None
+            pool.end(server, ok=True, sent_at=self.sent_at)
             try:
                 self.decided = _Done(call.parse(answer))
             except GLFeatError as err:
@@ -517,15 +640,18 @@ class _Exchange:
             error.request_id = _echoed_id(answer, body) or self.request_id
             retryable = call.retry and answer.status_code in policy.statuses
             wait = None if error.retry_after is None else min(error.retry_after, policy.max_retry_after_s)
-            pool.end(server, ok=False, retry_after=wait if retryable else None)
+            self.unreachable_since = None
+            pool.end(server, ok=False, retry_after=wait if retryable else None, sent_at=self.sent_at)
             what = str(answer.status_code)
-        backoff = self.client._backoff(self.attempt) if retryable else None
+        self.retried += 1
+        backoff = self.client._backoff(self.retried) if retryable else None
         if backoff is None:
             error.attempts = self.attempt
             raise error
         log.debug(
-            "%s %s%s: %s on attempt %d of %d, again in %.2f s (request id %s)",
-            call.method, server.url, call.path, what, self.attempt, policy.attempts, backoff, error.request_id,
+            "%s %s%s: %s on attempt %d (%d of %d counted), again in %.2f s (request id %s)",
+            call.method, server.url, call.path, what, self.attempt, self.retried, policy.attempts, backoff,
+            error.request_id,
         )  # fmt: skip
         self.decided = _Sleep(backoff)
 
@@ -552,8 +678,8 @@ class _Client:
         seed: int | None = None,
         api_key: str | None = None,
     ):
-        self.pool = ServerPool(_flatten(urls))
         self.retry = retry or RetryPolicy()
+        self.pool = ServerPool(_flatten(urls), self.retry)
         self.timeout = (
             timeout if isinstance(timeout, httpx.Timeout) else httpx.Timeout(timeout, connect=min(10.0, timeout))
         )
@@ -671,9 +797,18 @@ class GLFeatClient(_Client):
         """
         return self._send(_extract_call(image, _options(options, kwargs)))
 
-    def extract_batch(self, images: Sequence[ImageSource], options: ExtractOptions | None = None, **kwargs):
-        """Several images in one ``/extract/batch`` request (at most the server's ``max_batch_images``); results
-        in order. One bad image fails the request: prefer :meth:`extract_many` for folders."""
+    def extract_batch(
+        self, images: Sequence[ImageSource], options: ExtractOptions | None = None, **kwargs
+    ) -> list[Features | wire.ItemError]:
+        """Several images in one ``/extract/batch`` request (at most the server's ``max_batch_images``).
+
+        Returns:
+            One item per image, in order: its :class:`Features`, or a :class:`glfeat_contract.wire.ItemError`
+            (``status``, ``detail``, ``index``) when the service rejected that image alone (400 undecodable, 413,
+            415, 504 past the deadline, ...); such items are not retried, and reading features of one raises an
+            AttributeError that quotes it. Check with ``isinstance(item, wire.ItemError)``. What concerns the whole
+            request (connection, 401, 429, 503, too many images, a bad option) raises as :meth:`extract` does.
+        """
         return self._send(_batch_call(images, _options(options, kwargs)))
 
     def extract_many(
@@ -813,8 +948,10 @@ class AsyncGLFeatClient(_Client):
         call = await asyncio.to_thread(_extract_call, image, _options(options, kwargs))
         return await self._send(call)
 
-    async def extract_batch(self, images: Sequence[ImageSource], options: ExtractOptions | None = None, **kwargs):
-        """As :meth:`GLFeatClient.extract_batch`."""
+    async def extract_batch(
+        self, images: Sequence[ImageSource], options: ExtractOptions | None = None, **kwargs
+    ) -> list[Features | wire.ItemError]:
+        """As :meth:`GLFeatClient.extract_batch` (one result or :class:`wire.ItemError` per image, in order)."""
         call = await asyncio.to_thread(_batch_call, images, _options(options, kwargs))
         return await self._send(call)
 

@@ -182,6 +182,10 @@ class Proxy:
     request_id) and echo the request's ``X-Request-ID`` (``headers`` may replace it). Every other request is
     forwarded, with its Authorization and request-id headers, and the answer relayed. ``log`` lists (path, status)
     and ``seen`` the headers (lower-case names) of each request.
+
+    :meth:`pause` closes the listening socket and every open connection, so that connecting is refused (a server
+    that went away); :meth:`resume` listens again on the same port; :meth:`pause_for` does both, the second after
+    a delay, in the background.
     """
 
     FORWARDED = ("content-type", "accept", "authorization", "x-request-id", "x-request-attempt")
@@ -203,6 +207,8 @@ class Proxy:
         self.seen: list[dict[str, str]] = []
         self.failed = 0
         self.lock = threading.Lock()
+        self.connections: set[socket.socket] = set()
+        self.resumed_at: int | None = None  # len(log) when the proxy last resumed
         self.http = httpx.Client(timeout=WAIT_S, trust_env=False)
         proxy = self
 
@@ -211,6 +217,17 @@ class Proxy:
 
             def log_message(self, *args):  # quiet
                 pass
+
+            def setup(self):
+                super().setup()
+                with proxy.lock:
+                    proxy.connections.add(self.connection)
+
+            def finish(self):
+                with contextlib.suppress(OSError):
+                    super().finish()
+                with proxy.lock:
+                    proxy.connections.discard(self.connection)
 
             def _refuse(self, status: int, headers: dict[str, str]):
                 request_id = self.headers.get("x-request-id")
@@ -228,7 +245,7 @@ class Proxy:
                 self.wfile.write(payload)
 
             def _any(self):
-                with contextlib.suppress(BrokenPipeError, ConnectionResetError):  # the client left (a CLI that exited)
+                with contextlib.suppress(OSError):  # the client left (a CLI that exited), or the proxy paused
                     self._handle()
 
             def _handle(self):
@@ -262,11 +279,46 @@ class Proxy:
 
             do_GET = do_POST = _any
 
-        self.server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        self.server.daemon_threads = True
+        self._handler = Handler
+        self.paused = False
+        self._listen(0)
         self.url = f"http://127.0.0.1:{self.server.server_address[1]}"
+
+    def _listen(self, port: int) -> None:
+        self.server = http.server.ThreadingHTTPServer(("127.0.0.1", port), self._handler)
+        self.server.daemon_threads = True
         self.thread = threading.Thread(target=self.server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
         self.thread.start()
+
+    def pause(self) -> None:
+        """Stop listening and drop every open connection: new connections are refused until :meth:`resume`."""
+        self.paused = True
+        self.server.shutdown()
+        self.server.server_close()
+        with self.lock:
+            open_now = list(self.connections)
+        for conn in open_now:
+            with contextlib.suppress(OSError):
+                conn.shutdown(socket.SHUT_RDWR)
+
+    def resume(self) -> None:
+        """Listen again on the same port."""
+        with self.lock:
+            self.resumed_at = len(self.log)
+        self._listen(self.server.server_address[1])
+        self.paused = False
+
+    def pause_for(self, seconds: float) -> threading.Thread:
+        """:meth:`pause` now and :meth:`resume` after ``seconds`` (in a thread, returned)."""
+        self.pause()
+        thread = threading.Timer(seconds, self.resume)
+        thread.start()
+        return thread
+
+    def after_resume(self) -> list[dict[str, str]]:
+        """The headers of the requests that came after the last :meth:`resume`."""
+        with self.lock:
+            return list(self.seen[self.resumed_at or 0 :])
 
     def requests(self, path: str | None = None) -> list[tuple[str, int]]:
         with self.lock:
@@ -278,8 +330,9 @@ class Proxy:
             return [h for e, h in zip(self.log, self.seen, strict=True) if path is None or e[0] == path]
 
     def close(self):
-        self.server.shutdown()
-        self.server.server_close()
+        if not self.paused:
+            self.server.shutdown()
+            self.server.server_close()
         self.http.close()
 
 

@@ -160,11 +160,14 @@ def test_errors_are_typed_and_not_retried(client, photo):
 
 def test_connection_errors_are_retried_then_raised(photo, dead_url):
     dead = dead_url
-    with GLFeatClient(dead, retry=RetryPolicy(attempts=3, backoff_s=0.01)) as c:
+    with GLFeatClient(dead, retry=RetryPolicy(backoff_s=0.01, give_up_unreachable_s=0.3)) as c:
         with pytest.raises(TransportError) as err:
             c.extract(photo)
-        assert err.value.attempts == 3
+        assert err.value.attempts >= 3  # refused connections are retried by time, not counted against attempts
         assert c.health() == {dead: "unreachable"}
+    with GLFeatClient(dead, retry=NO_RETRY) as c, pytest.raises(TransportError) as err:
+        c.extract(photo)
+    assert err.value.attempts == 1 and "connection refused" in str(err.value)
 
 
 def test_retry_on_503_honours_retry_after(url, photo, client, make_proxy):

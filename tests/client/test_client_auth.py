@@ -148,12 +148,12 @@ def test_the_id_the_server_echoed_wins(url, photo, make_proxy):
 
 
 def test_transport_and_response_errors_carry_the_request_id(dead_url, url, token, logs):
-    retry = RetryPolicy(attempts=2, backoff_s=0.01)
+    retry = RetryPolicy(backoff_s=0.01, give_up_unreachable_s=0.2)
     with GLFeatClient(dead_url, retry=retry, api_key=token) as c, pytest.raises(TransportError) as err:
         c.info()
-    assert err.value.attempts == 2 and HEX_ID.fullmatch(err.value.request_id)
+    assert err.value.attempts >= 2 and HEX_ID.fullmatch(err.value.request_id)
     assert str(err.value).endswith(f"(request id {err.value.request_id})")
-    assert "again in 0.0" in logs.text and err.value.request_id in logs.text  # the retry's debug line
+    assert "probing again" in logs.text and err.value.request_id in logs.text  # the retry's debug line
     assert_secret_absent(token, err.value, repr(err.value), logs.text)
 
     # /healthz answers JSON where the wire format is expected: a ResponseError, with the id the service echoed
@@ -293,7 +293,9 @@ def test_cli_401_is_one_line_and_exit_3(url, make_proxy, token, cli, photos, tmp
     wrong = "glf_" + secrets.token_urlsafe(24)
     r = cli("extract", images, "--out", h5, "--url", proxy.url, "--api-key", wrong, "--no-progress",
             "--max-keypoints", "128")  # fmt: skip
-    assert r.returncode == 3 and "Traceback" not in r.stderr and "not accepted" in r.stderr.strip().splitlines()[-1]
+    # concurrent uploads cut off by the 401 may log a warning after the error line; the error is one of the lines
+    errors = [line for line in r.stderr.splitlines() if line.startswith("error:")]
+    assert r.returncode == 3 and "Traceback" not in r.stderr and len(errors) == 1 and "not accepted" in errors[0]
     assert_secret_absent(wrong, r.stdout, r.stderr)
 
     r = cli("extract", images, "--out", h5, "--url", proxy.url, "--api-key", token, "--no-progress",
