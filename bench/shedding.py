@@ -1,0 +1,145 @@
+"""Load shedding under overload: latency of the 503s and their ``Retry-After``.
+
+Starts a real ``python -m glfeat_service`` (random weights, CPU) on 127.0.0.1, saturates it with ``--concurrency``
+concurrent uploads of one ``--size`` JPEG for ``--duration`` seconds (each client sends its next request as soon as
+the last one is answered), and prints the count of each status, p50/p99 latency of the 503s and of the 200s, and the
+``Retry-After`` values of the 503s.
+
+    .venv/bin/python bench/shedding.py
+    .venv/bin/python bench/shedding.py --concurrency 64 --duration 10 --max-queue 8 --size 640x480
+
+Only loopback traffic; the load is bounded by ``--duration`` and ``--concurrency``; the server is stopped at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import collections
+import os
+import re
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def jpeg(width: int, height: int) -> bytes:
+    rng = np.random.default_rng(0)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (height, width, 3), dtype=np.uint8), (5, 5), 0)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    assert ok
+    return buf.tobytes()
+
+
+def percentile(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else float("nan")
+
+
+async def load(url: str, body: bytes, concurrency: int, duration: float) -> list[tuple[int, float, str | None]]:
+    out: list[tuple[int, float, str | None]] = []
+    end = time.monotonic() + duration
+    limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
+    async with httpx.AsyncClient(base_url=url, limits=limits, timeout=60) as client:
+
+        async def worker() -> None:
+            while time.monotonic() < end:
+                t = time.perf_counter()
+                try:
+                    r = await client.post("/extract", content=body, headers={"content-type": "image/jpeg"})
+                    out.append((r.status_code, time.perf_counter() - t, r.headers.get("retry-after")))
+                except httpx.HTTPError as err:
+                    out.append((-1, time.perf_counter() - t, type(err).__name__))
+
+        await asyncio.gather(*(worker() for _ in range(concurrency)))
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--concurrency", type=int, default=48)
+    ap.add_argument("--duration", type=float, default=10.0)
+    ap.add_argument("--max-queue", type=int, default=8)
+    ap.add_argument("--size", default="640x480")
+    ap.add_argument("--ready-timeout", type=float, default=120.0)
+    args = ap.parse_args()
+    width, height = (int(v) for v in args.size.split("x"))
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    env = {
+        **os.environ,
+        "GLFEAT_ALLOW_RANDOM_WEIGHTS": "1",
+        "GLFEAT_DEVICE": "cpu",
+        "GLFEAT_LOG_LEVEL": "info",
+        "GLFEAT_MAX_QUEUE": str(args.max_queue),
+    }
+    log_file = tempfile.TemporaryFile("w+")  # noqa: SIM115 (read after the server stopped)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "glfeat_service", "--host", "127.0.0.1", "--port", str(port)],
+        cwd=ROOT,
+        env=env,
+        stdout=log_file,
+        stderr=subprocess.STDOUT,
+    )
+    try:
+        end = time.monotonic() + args.ready_timeout
+        while time.monotonic() < end:
+            if proc.poll() is not None:
+                print(f"server exited with {proc.returncode}", file=sys.stderr)
+                return 1
+            try:
+                if httpx.get(url + "/readyz", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        else:
+            print("server not ready in time", file=sys.stderr)
+            return 1
+        body = jpeg(width, height)
+        results = asyncio.run(load(url, body, args.concurrency, args.duration))
+        metrics = httpx.get(url + "/metrics", timeout=5).text
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    log_file.seek(0)
+    server_shed = [float(m.group(1)) for m in re.finditer(r"POST /extract 503 \S+ ([0-9.]+)ms", log_file.read())]
+    statuses = collections.Counter(s for s, _, _ in results)
+    shed = [t * 1e3 for s, t, _ in results if s == 503]
+    ok = [t * 1e3 for s, t, _ in results if s == 200]
+    retry = collections.Counter(ra for s, _, ra in results if s == 503)
+    print(f"load: {args.concurrency} clients x {args.duration:.0f} s, {width}x{height} JPEG ({len(body)} B), "
+          f"max_queue={args.max_queue}, {os.cpu_count()} cores")  # fmt: skip
+    print("statuses:", dict(sorted(statuses.items())))
+    print(f"503 latency ms: n={len(shed)} p50={percentile(shed, 50):.1f} p99={percentile(shed, 99):.1f} "
+          f"max={max(shed, default=float('nan')):.1f}")  # fmt: skip
+    print(f"503 time inside the app (access log) ms: n={len(server_shed)} p50={percentile(server_shed, 50):.1f} "
+          f"p99={percentile(server_shed, 99):.1f}")  # fmt: skip
+    print(f"200 latency ms: n={len(ok)} p50={percentile(ok, 50):.1f} p99={percentile(ok, 99):.1f}")
+    print("Retry-After values:", dict(sorted(retry.items(), key=lambda kv: str(kv[0]))))
+    for line in metrics.splitlines():
+        if line.startswith(("glfeat_drain_images_per_second", "glfeat_inference_seconds_per_pixel",
+                            "glfeat_images_in_flight", "glfeat_images_refused_late")):  # fmt: skip
+            print("metric:", line)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
