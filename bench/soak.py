@@ -7,7 +7,9 @@ sending ``--extract`` ``/extract`` requests (real photos of ``--data``, 640x480 
 * statuses: every status seen, with counts (only 200 and 503 are expected under overload);
 * wrong results: a 200 ``/extract`` whose features differ from that image's reference (its first answer, checked
   bit for bit: batching must not change results), a ``/match`` whose matches differ from its reference;
-* the server's RSS after the warm-up round and after the soak, and their ratio;
+* the server's RSS after the warm-up (one sequential round for the references, then ``--warmup`` requests with the
+  soak's own mix and concurrency, so that the allocator has reached its working set) and after the soak, and their
+  ratio: growth over the soak is what a leak would show;
 * throughput and latency percentiles of the 200s.
 
     .venv/bin/python bench/soak.py                                  # 64 clients, 2000 /extract + 300 /match
@@ -128,6 +130,7 @@ def main() -> int:
     ap.add_argument("--extract", type=int, default=2000, help="/extract requests")
     ap.add_argument("--match", type=int, default=300, help="/match requests (two feature sets each)")
     ap.add_argument("--images", type=int, default=8, help="distinct photos")
+    ap.add_argument("--warmup", type=int, default=200, help="requests of the same mix before the RSS baseline")
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--max-seconds", type=float, default=900.0)
     ap.add_argument("--json", type=Path)
@@ -159,16 +162,14 @@ def main() -> int:
         pairs = [(i, j) for i in range(len(images)) for j in range(i + 1, len(images))]
         for i, j in pairs[:4]:
             soak.match(i, j)
-        rss_warm = rss_kib(proc.pid)
-        soak.statuses.clear()
-        soak.latency_ok.clear()
-
-        jobs = [("extract", k % len(images)) for k in range(args.extract)]
-        jobs += [("match", pairs[k % len(pairs)]) for k in range(args.match)]
         rng = np.random.default_rng(0)
-        jobs = [jobs[k] for k in rng.permutation(len(jobs))]
+
+        def mix(extracts: int, matches: int) -> list:
+            jobs = [("extract", k % len(images)) for k in range(extracts)]
+            jobs += [("match", pairs[k % len(pairs)]) for k in range(matches)]
+            return [jobs[k] for k in rng.permutation(len(jobs))]
+
         stop_at = time.monotonic() + args.max_seconds
-        start = time.monotonic()
 
         def run(job):
             if time.monotonic() > stop_at:
@@ -180,8 +181,14 @@ def main() -> int:
                 with soak.lock:
                     soak.statuses[f"{kind} {type(exc).__name__}"] += 1
 
+        share = args.match / max(args.extract + args.match, 1)
         with ThreadPoolExecutor(args.clients) as pool:
-            list(pool.map(run, jobs))
+            list(pool.map(run, mix(args.warmup - int(args.warmup * share), int(args.warmup * share))))
+            rss_warm = rss_kib(proc.pid)
+            soak.statuses.clear()
+            soak.latency_ok.clear()
+            start = time.monotonic()
+            list(pool.map(run, mix(args.extract, args.match)))
         wall = time.monotonic() - start
         rss_after = rss_kib(proc.pid)
     finally:
@@ -196,7 +203,7 @@ def main() -> int:
     unexpected = {k: v for k, v in soak.statuses.items() if not k.endswith((" 200", " 503"))}
     report = {
         "clients": args.clients,
-        "requests": {"extract": args.extract, "match": args.match},
+        "requests": {"warmup": args.warmup, "extract": args.extract, "match": args.match},
         "statuses": dict(sorted(soak.statuses.items())),
         "unexpected_statuses": unexpected,
         "wrong_results": len(soak.wrong),

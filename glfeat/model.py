@@ -219,14 +219,7 @@ class GLFeat(GLFeatNet):
         tensor = inf.image_to_tensor(image).to(self.device)
         size = (int(tensor.shape[2]), int(tensor.shape[1]))
         tensor, scale = inf.resize_long_edge(tensor, cfg.resize)
-        if cfg.scales == (1.0,):
-            return PreparedImage(tensor, scale, size, cfg)
-        single = cfg.replace(scales=(1.0,))
-        parts = []
-        for s in cfg.scales:
-            t, (sx, sy) = inf.resize_by(tensor, s)
-            parts.append(PreparedImage(t, (scale[0] * sx, scale[1] * sy), size, single))
-        return PreparedImage(tensor, scale, size, cfg, tuple(parts))
+        return prepared_at_scales(tensor, scale, size, cfg)
 
     def extract_prepared(
         self, items: Sequence[PreparedImage], workers: int = 1, batch_size: int | None = None
@@ -310,6 +303,20 @@ class GLFeat(GLFeatNet):
             raise ValueError("precision float16 needs a CUDA device; use bfloat16 on CPU")
         dtype = torch.float16 if precision == "float16" else torch.bfloat16
         return torch.autocast(device_type=device_type, dtype=dtype)
+
+
+def prepared_at_scales(
+    tensor: torch.Tensor, scale: tuple[float, float], size: tuple[int, int], config: ExtractConfig
+) -> PreparedImage:
+    """A resized image as a :class:`PreparedImage`, with one part per scale of a multi-scale ``config``."""
+    if config.scales == (1.0,):
+        return PreparedImage(tensor, scale, size, config)
+    single = config.replace(scales=(1.0,))
+    parts = []
+    for s in config.scales:
+        t, (sx, sy) = inf.resize_by(tensor, s)
+        parts.append(PreparedImage(t, (scale[0] * sx, scale[1] * sy), size, single))
+    return PreparedImage(tensor, scale, size, config, tuple(parts))
 
 
 def merge_scales(features: list[Features], max_keypoints: int | None) -> Features:

@@ -28,7 +28,7 @@ from PIL import Image, UnidentifiedImageError
 
 from glfeat import inference as inf
 from glfeat.config import ExtractConfig
-from glfeat.model import PreparedImage
+from glfeat.model import PreparedImage, prepared_at_scales
 
 #: Media types the service decodes, and Pillow's name of each format.
 SUPPORTED: dict[str, str] = {
@@ -252,12 +252,4 @@ def prepare_image(device: torch.device, image: np.ndarray, config: ExtractConfig
         raise ValueError(f"image is empty: {image.shape[0]} x {image.shape[1]} pixels")
     size = (int(image.shape[1]), int(image.shape[0]))
     tensor, scale = resize_long_edge_uint8(image, config.resize)
-    tensor = tensor.to(device)
-    if config.scales == (1.0,):
-        return PreparedImage(tensor, scale, size, config)
-    single = config.replace(scales=(1.0,))
-    parts = []
-    for s in config.scales:
-        t, (sx, sy) = inf.resize_by(tensor, s)
-        parts.append(PreparedImage(t, (scale[0] * sx, scale[1] * sy), size, single))
-    return PreparedImage(tensor, scale, size, config, tuple(parts))
+    return prepared_at_scales(tensor.to(device), scale, size, config)
