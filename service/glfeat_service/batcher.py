@@ -168,6 +168,7 @@ class Batcher:
         on_batch: called on the inference thread after each group with ``(size, inference_s, queue_waits_s)``.
         device: the device ``run_batch`` runs on (the label of its measured speed).
         drain_window_s: the recent window over which the drain rate (images per second) is measured.
+        thread_init: called once on the inference thread when it starts (e.g. to lower its CPU priority).
     """
 
     def __init__(
@@ -181,6 +182,7 @@ class Batcher:
         on_batch: Callable[[int, float, list[float]], None] | None = None,
         device: str = "default",
         drain_window_s: float = 10.0,
+        thread_init: Callable[[], None] | None = None,
     ) -> None:
         if max_batch_size < 1 or max_queue < 1 or max_batch_pixels < 1 or max_delay_s < 0:
             raise ValueError("max_batch_size, max_queue and max_batch_pixels must be >= 1, max_delay_s >= 0")
@@ -192,6 +194,7 @@ class Batcher:
         self.on_batch = on_batch
         self.device = device
         self.drain_window_s = drain_window_s
+        self.thread_init = thread_init
         self.slots = Slots(max_queue, "images", self._retry_after_for)
         self._jobs: collections.deque[_Job] = collections.deque()
         self._cond = threading.Condition()
@@ -358,6 +361,11 @@ class Batcher:
 
     # ---------------------------------------------------------------------------------------- inference thread
     def _loop(self) -> None:
+        if self.thread_init is not None:
+            try:
+                self.thread_init()
+            except Exception:
+                log.exception("the inference thread's initializer failed; continuing")
         while not (self._stopping.is_set() and not self._jobs):
             try:
                 batch = self._gather()

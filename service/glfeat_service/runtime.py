@@ -6,7 +6,10 @@ from __future__ import annotations
 
 import asyncio
 import contextvars
+import functools
 import logging
+import os
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -54,6 +57,18 @@ def load_model(settings: Settings) -> glfeat.GLFeat:
             "(--allow-random-weights) to serve a randomly initialised model for development; its features are "
             "meaningless."
         ) from None
+
+
+def lower_thread_priority(nice: int) -> None:
+    """Add ``nice`` to the calling thread's niceness (Linux: per thread; threads it starts inherit it). Elsewhere, or
+    when not permitted, nothing changes."""
+    if nice <= 0 or not hasattr(os, "setpriority"):
+        return
+    tid = threading.get_native_id()
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, min(os.getpriority(os.PRIO_PROCESS, tid) + nice, 19))
+    except OSError as err:
+        log.debug("could not lower the priority of thread %d: %s", tid, err)
 
 
 async def shed_early(request: Request) -> None:
@@ -120,7 +135,8 @@ class Runtime:
             {**self.model_info, "device": str(self.model.device), "precision": s.precision,
              "wire_version": str(wire.WIRE_VERSION)}
         )  # fmt: skip
-        self.pool = ThreadPoolExecutor(s.decode_workers, thread_name_prefix="glfeat-worker")
+        init = functools.partial(lower_thread_priority, s.worker_nice)
+        self.pool = ThreadPoolExecutor(s.decode_workers, thread_name_prefix="glfeat-worker", initializer=init)
         self.batcher = Batcher(
             self._predict,
             max_batch_size=s.max_batch_size,
@@ -129,24 +145,27 @@ class Runtime:
             max_queue=s.max_queue,
             on_batch=self.metrics.observe_batch,
             device=str(self.model.device),
+            thread_init=init,
         )
         self.metrics.bind(self.batcher, self.model.device, self.match_slots)
         self.batcher.start()
         self.state = "warming up"
 
     async def warm_up(self) -> None:
-        """One full batch through the whole batching path (prepare, queue, predict); then ready."""
+        """Two full batches through the whole batching path (prepare, queue, predict); then ready."""
         try:
             if self.settings.warmup:
                 rng = np.random.default_rng(0)
                 image = rng.integers(0, 256, (*WARMUP_SIZE, 3), dtype=np.uint8)
                 deadline = time.monotonic() + max(self.settings.request_timeout_s, 300.0)
                 prepared = await self.in_pool(pipeline.prepare, self.model, image, self.config(), deadline=deadline)
-                # a full batch, so that the batcher closes it at once instead of waiting max_delay for more
+                # a full batch, so that the batcher closes it at once instead of waiting max_delay for more; twice,
+                # since the batcher refuses a job its deadline cannot fit only once it has two speed measurements
                 copies = min(self.settings.max_batch_size, self.settings.max_queue)
-                await asyncio.gather(
-                    *(self.batcher.submit(prepared, prepared.key, prepared.pixels, deadline) for _ in range(copies))
-                )
+                for _ in range(2):
+                    await asyncio.gather(
+                        *(self.batcher.submit(prepared, prepared.key, prepared.pixels, deadline) for _ in range(copies))
+                    )
             if self.state != "warming up":  # shut down meanwhile
                 return
             self.state = "ready"

@@ -60,6 +60,13 @@ class Settings(BaseSettings):
     max_batch_pixels: int = Field(16_000_000, ge=1, description="most network-input pixels (padded) in one batch")
     max_queue: int = Field(64, ge=1, description="most images admitted at once (decoding, queued or running)")
     decode_workers: int = Field(2, ge=1, le=64, description="threads that decode, pre-process and encode")
+    worker_nice: int = Field(
+        0,
+        ge=0,
+        le=19,
+        description="niceness added to the inference and decode threads (Linux), so that the event loop, which "
+        "answers cheap requests and refusals, gets the CPU first when all cores are busy (0: unchanged)",
+    )
     max_match_queue: int = Field(
         8, ge=1, description="most feature-set /match requests admitted at once (CPU work, apart from the images)"
     )

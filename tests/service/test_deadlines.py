@@ -124,6 +124,18 @@ def test_a_large_image_gets_504_at_once_and_the_next_small_one_200(model):
         assert batcher.admitted == 0
 
 
+def test_right_after_the_warm_up_a_large_image_gets_504_without_running(model):
+    settings = Settings(max_batch_size=2, max_delay_ms=0, request_timeout_s=3.0)
+    big = encode(np.full((3072, 4096, 3), 90, np.uint8))
+    with serve(settings, model=model) as client:
+        batcher = client.app.state.runtime.batcher
+        calls = batcher.network_calls
+        r = client.post("/extract", content=big, headers=PNG)
+        assert r.status_code == 504, r.text
+        assert "would take" in r.json()["detail"]
+        assert batcher.network_calls == calls
+
+
 def test_timed_out_requests_free_their_places_and_dead_jobs_do_not_run():
     model = seeded_model()
     settings = Settings(max_batch_size=1, max_delay_ms=0, max_queue=4, request_timeout_s=1.0)
