@@ -66,6 +66,8 @@ class Server:
             httpx.get(self.url + "/healthz", timeout=WAIT_S)
         except httpx.ConnectError:
             return True
+        except (httpx.RemoteProtocolError, httpx.ReadError):  # accepted in the instant the listener closed
+            return True
         return False
 
     def wait_refused(self, within_s: float) -> float:
