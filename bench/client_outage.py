@@ -4,9 +4,9 @@
    -v --no-progress`` on a folder of ``--images`` synthetic JPEGs. Once ``--stop-after`` images are stored, the
    server is killed (SIGKILL), left down for ``--down`` seconds, and started again on the same port. Prints the
    time from the restarted server being ready (its ``/readyz`` first answering 200, polled every 20 ms) to the
-   client's next stored image (target: at most 2 s), and checks that every image was written.
+   client's next stored image (expected: at most 2 s), and checks that every image was written.
 2. Runs the same command against a port where nothing listens and prints how long it took to exit, its status
-   and message, and whether an output file was left (target: exit 3 within 10 s with the default give-up of 8 s,
+   and message, and whether an output file was left (expected: exit 3 within 10 s with the default give-up of 8 s,
    no file).
 
     .venv/bin/python bench/client_outage.py
@@ -132,7 +132,7 @@ def outage(args, tmp: Path) -> int:
     print(f"images stored before the outage {before}, after {len(stored) - before}, of {args.images}")
     if after:
         gap = after[0] - ready
-        print(f"server ready -> next stored image: {gap:.2f} s (target <= 2 s) {'OK' if gap <= 2.0 else 'SLOW'}")
+        print(f"server ready -> next stored image: {gap:.2f} s (expected <= 2 s) {'OK' if gap <= 2.0 else 'SLOW'}")
     else:
         print("no image stored after the server came back")
     print(f"client exit status {client.returncode}; last line: {lines[-1] if lines else ''}")
@@ -148,7 +148,7 @@ def unreachable(args, tmp: Path) -> int:
     start = time.monotonic()
     r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     took = time.monotonic() - start
-    print(f"no server: exit {r.returncode} after {took:.2f} s (target <= 10 s) {'OK' if took <= 10.5 else 'SLOW'}")
+    print(f"no server: exit {r.returncode} after {took:.2f} s (expected <= 10 s) {'OK' if took <= 10.5 else 'SLOW'}")
     for line in r.stderr.strip().splitlines():
         print("  " + line)
     print(f"output file left behind: {out.exists()}")

@@ -103,7 +103,7 @@ def main() -> int:
     for i, s_large, lat_large, s_small, lat_small in rows:
         verdict = "ok" if s_large == 504 and s_small == 200 and lat_small < 2.0 else "MISS"
         print(f"run {i}: large -> {s_large} in {lat_large * 1e3:.0f} ms; small -> {s_small} "
-              f"{lat_small * 1e3:.0f} ms after it ({verdict}; target 200 within 2 s)")  # fmt: skip
+              f"{lat_small * 1e3:.0f} ms after it ({verdict}; expected: 200 within 2 s)")  # fmt: skip
     return 0
 
 
