@@ -14,10 +14,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -25,13 +22,9 @@ import cv2
 import httpx
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from local_service import BEHAVIOUR_ENV, local_service
 
 
 def jpeg(width: int, height: int, seed: int = 0) -> bytes:
@@ -56,34 +49,13 @@ def main() -> int:
     ap.add_argument("--request-timeout-s", type=float, default=1.0)
     ap.add_argument("--ready-timeout", type=float, default=120.0)
     args = ap.parse_args()
-    port = free_port()
-    url = f"http://127.0.0.1:{port}"
-    env = {**os.environ, "GLFEAT_ALLOW_RANDOM_WEIGHTS": "1", "GLFEAT_DEVICE": "cpu", "GLFEAT_LOG_LEVEL": "warning"}
-    log_file = tempfile.TemporaryFile("w+")  # noqa: SIM115 (read after the server stopped)
-    cmd = [sys.executable, "-m", "glfeat_service", "--host", "127.0.0.1", "--port", str(port),
-           "--request-timeout-s", str(args.request_timeout_s)]  # fmt: skip
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=log_file)
     rows = []
-    try:
-        end = time.monotonic() + args.ready_timeout
-        while time.monotonic() < end:
-            if proc.poll() is not None:
-                log_file.seek(0)
-                print(f"server exited with {proc.returncode}:\n{log_file.read()}", file=sys.stderr)
-                return 1
-            try:
-                if httpx.get(url + "/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
-        else:
-            print("server not ready in time", file=sys.stderr)
-            return 1
+    flags = ("--request-timeout-s", str(args.request_timeout_s))
+    with local_service(*flags, env=BEHAVIOUR_ENV, ready_timeout=args.ready_timeout) as service:
         large = jpeg(*args.large)
         small = jpeg(*args.small, seed=1)
         headers = {"content-type": "image/jpeg"}
-        with httpx.Client(base_url=url, timeout=60) as client:
+        with httpx.Client(base_url=service.url, timeout=60) as client:
             for i in range(args.repeats):
                 t0 = time.perf_counter()
                 r_large = client.post("/extract", content=large, headers=headers)
@@ -92,12 +64,6 @@ def main() -> int:
                 t2 = time.perf_counter()
                 rows.append((i, r_large.status_code, t1 - t0, r_small.status_code, t2 - t1))
                 time.sleep(0.5)
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
     print(f"large {args.large[0]}x{args.large[1]} JPEG ({len(large)} B), small {args.small[0]}x{args.small[1]} "
           f"({len(small)} B), request_timeout_s={args.request_timeout_s:g}, {os.cpu_count()} cores")  # fmt: skip
     for i, s_large, lat_large, s_small, lat_small in rows:

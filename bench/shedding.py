@@ -18,10 +18,7 @@ import asyncio
 import collections
 import os
 import re
-import socket
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -30,12 +27,9 @@ import httpx
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from local_service import BEHAVIOUR_ENV, local_service  # noqa: E402
 
 
 def jpeg(width: int, height: int) -> bytes:
@@ -78,49 +72,13 @@ def main() -> int:
     ap.add_argument("--ready-timeout", type=float, default=120.0)
     args = ap.parse_args()
     width, height = (int(v) for v in args.size.split("x"))
-    port = free_port()
-    url = f"http://127.0.0.1:{port}"
-    env = {
-        **os.environ,
-        "GLFEAT_ALLOW_RANDOM_WEIGHTS": "1",
-        "GLFEAT_DEVICE": "cpu",
-        "GLFEAT_LOG_LEVEL": "info",
-        "GLFEAT_MAX_QUEUE": str(args.max_queue),
-    }
-    log_file = tempfile.TemporaryFile("w+")  # noqa: SIM115 (read after the server stopped)
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "glfeat_service", "--host", "127.0.0.1", "--port", str(port)],
-        cwd=ROOT,
-        env=env,
-        stdout=log_file,
-        stderr=subprocess.STDOUT,
-    )
-    try:
-        end = time.monotonic() + args.ready_timeout
-        while time.monotonic() < end:
-            if proc.poll() is not None:
-                print(f"server exited with {proc.returncode}", file=sys.stderr)
-                return 1
-            try:
-                if httpx.get(url + "/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
-        else:
-            print("server not ready in time", file=sys.stderr)
-            return 1
+    env = {**BEHAVIOUR_ENV, "GLFEAT_LOG_LEVEL": "info", "GLFEAT_MAX_QUEUE": str(args.max_queue)}
+    with local_service(env=env, ready_timeout=args.ready_timeout) as service:
+        url = service.url
         body = jpeg(width, height)
         results = asyncio.run(load(url, body, args.concurrency, args.duration))
         metrics = httpx.get(url + "/metrics", timeout=5).text
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-    log_file.seek(0)
-    server_shed = [float(m.group(1)) for m in re.finditer(r"POST /extract 503 \S+ ([0-9.]+)ms", log_file.read())]
+    server_shed = [float(m.group(1)) for m in re.finditer(r"POST /extract 503 \S+ ([0-9.]+)ms", service.log())]
     statuses = collections.Counter(s for s, _, _ in results)
     shed = [t * 1e3 for s, t, _ in results if s == 503]
     ok = [t * 1e3 for s, t, _ in results if s == 200]

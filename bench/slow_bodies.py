@@ -22,9 +22,7 @@ import contextlib
 import os
 import select
 import socket
-import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -34,15 +32,13 @@ import httpx
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+
+from local_service import BEHAVIOUR_ENV, local_service  # noqa: E402
+
 PHOTOS = ROOT.parent / "shared" / "data" / "photos"
 BODY_BYTES = 100_000
 GRACE_S = 2.0  # the rate bound's grace (BodyTimeMiddleware's default)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def photo_jpeg(width: int = 640, height: int = 480) -> tuple[bytes, str]:
@@ -123,28 +119,8 @@ def main() -> int:
     ap.add_argument("server_args", nargs="*", help="flags for the server, after --")
     args = ap.parse_args()
     srv = build_server_parser().parse_known_args(args.server_args)[0]
-    port = free_port()
-    url = f"http://127.0.0.1:{port}"
-    env = {**os.environ, "GLFEAT_ALLOW_RANDOM_WEIGHTS": "1", "GLFEAT_DEVICE": "cpu", "GLFEAT_LOG_LEVEL": "warning"}
-    log_file = tempfile.TemporaryFile("w+")  # noqa: SIM115 (read after the server stopped)
-    cmd = [sys.executable, "-m", "glfeat_service", "--host", "127.0.0.1", "--port", str(port), *args.server_args]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=log_file)
-    try:
-        end = time.monotonic() + args.ready_timeout
-        while time.monotonic() < end:
-            if proc.poll() is not None:
-                log_file.seek(0)
-                print(f"server exited with {proc.returncode}:\n{log_file.read()}", file=sys.stderr)
-                return 1
-            try:
-                if httpx.get(url + "/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
-        else:
-            print("server not ready in time", file=sys.stderr)
-            return 1
+    with local_service(*args.server_args, env=BEHAVIOUR_ENV, ready_timeout=args.ready_timeout) as service:
+        port, url = service.port, service.url
         body, source = photo_jpeg()
         slow: list = [None] * args.slow
         normal: list = []
@@ -167,12 +143,6 @@ def main() -> int:
         normal_s = time.monotonic() - started
         for t in threads:
             t.join()
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
     bound = srv.body_timeout_s if srv.min_body_rate <= 0 else min(srv.body_timeout_s, GRACE_S)
     ok = sum(1 for s, _ in normal if s == 200)
     lat = sorted(t * 1e3 for s, t in normal if s == 200)
