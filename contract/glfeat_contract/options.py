@@ -14,6 +14,7 @@ the default of the library, the bounds and the description. Everything else is d
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import types
 import typing
@@ -73,8 +74,10 @@ def option(doc: str, **spec: Any) -> Any:
     return dataclasses.field(default=None, metadata={"spec": Spec(doc, **spec)})
 
 
+@functools.cache
 def specs(cls) -> dict[str, tuple[type, Spec]]:
-    """``name -> (value type, Spec)`` of an options class (``X | None`` unwrapped), in field order."""
+    """``name -> (value type, Spec)`` of an options class (``X | None`` unwrapped), in field order; read once per
+    class (every options and config object is checked against it)."""
     hints = typing.get_type_hints(cls)
     out = {}
     for f in dataclasses.fields(cls):
