@@ -85,10 +85,8 @@ def test_contract_imports_only_numpy_msgpack_and_the_standard_library():
 
 
 def test_no_import_cycle_among_the_service_modules():
-    graph = {
-        mod: {name for name in names if name in package_imports("glfeat_service")}
-        for mod, names in package_imports("glfeat_service").items()
-    }
+    found = package_imports("glfeat_service")
+    graph = {mod: {name for name in names if name in found} for mod, names in found.items()}
     for mod in graph:  # a package's __init__ importing its own submodules is not a cycle
         graph[mod] = {m for m in graph[mod] if m != mod and not mod.startswith(m + ".")}
     state: dict[str, int] = {}
