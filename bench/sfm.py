@@ -68,12 +68,15 @@ def default_weights(shared_weights: Path) -> str:
 
 
 @contextlib.contextmanager
-def local_server(weights: str, threads: int, log: Path):
-    """``python -m glfeat_service`` on a free loopback port, until the block ends."""
+def local_server(weights: str, threads: int | None, log: Path):
+    """``python -m glfeat_service`` on a free loopback port, until the block ends; its own thread defaults unless
+    ``threads`` is given."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "GLFEAT_WEIGHTS": weights, "GLFEAT_TORCH_THREADS": str(threads)}
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "GLFEAT_WEIGHTS": weights}
+    if threads:
+        env["GLFEAT_TORCH_THREADS"] = str(threads)
     with open(log, "wb") as out:
         proc = subprocess.Popen(
             [sys.executable, "-m", "glfeat_service", "--host", "127.0.0.1", "--port", str(port),
@@ -170,10 +173,11 @@ def main(argv=None) -> int:
     parser.add_argument("--scenes", nargs="*", help="scene names (default: all)")
     parser.add_argument("--url", action="append", help="use these servers instead of starting one")
     parser.add_argument("--weights", help="weights of the local server (default: shipped, else ALIKE-N)")
-    parser.add_argument("--max-keypoints", type=int, default=4096)
+    parser.add_argument("--max-keypoints", type=int, help="per image (default: the client's, i.e. the server's)")
     parser.add_argument("--resize", type=int, help="network long edge (default: the images as they are)")
     parser.add_argument("--ratio", type=float, default=sfm.SFM_RATIO, help="ratio test of the GLFeat matcher")
-    parser.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="COLMAP (and local torch) threads")
+    parser.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="COLMAP threads")
+    parser.add_argument("--server-threads", type=int, help="torch threads of the local server (default: its own)")
     parser.add_argument("--work", type=Path, help="keep the outputs here (default: a temporary folder)")
     parser.add_argument("--json", type=Path, help="write the results here")
     parser.add_argument("--no-localize", dest="localize", action="store_false")
@@ -192,7 +196,7 @@ def main(argv=None) -> int:
         urls = args.url
         if not urls:
             weights = args.weights or default_weights(args.shared_weights)
-            urls = [stack.enter_context(local_server(weights, args.threads, work / "server.log"))]
+            urls = [stack.enter_context(local_server(weights, args.server_threads, work / "server.log"))]
         client = stack.enter_context(GLFeatClient(urls, timeout=300))
         info = client.info()
         header = {

@@ -6,9 +6,9 @@ next image faults every page in again and the kernel zeroes it (``bench/allocato
 Raising the mmap threshold to glibc's maximum and the trim threshold keeps that memory in the heap for the next
 image. The price is that the process keeps its peak heap (it stays reusable, for any size).
 
-Process-wide and opt-in: the service and the ``glfeat`` commands call :func:`retain_freed_memory` at start-up;
-a program that embeds the library calls it once itself (``GLFEAT_RETAIN_FREED_MEMORY=0`` turns the commands' call off).
-It does nothing off glibc (macOS, musl, Windows).
+Process-wide, and on by default for CPU inference: :meth:`glfeat.GLFeat.from_pretrained` on the CPU, the service
+and the ``glfeat`` commands call :func:`retain_unless_disabled` (``GLFEAT_RETAIN_FREED_MEMORY=0`` keeps glibc's
+defaults). It does nothing off glibc (macOS, musl, Windows).
 """
 
 from __future__ import annotations

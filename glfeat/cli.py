@@ -1,4 +1,4 @@
-"""The ``glfeat`` command: ``extract``, ``serve``, ``eval``, ``train``, ``info``."""
+"""The ``glfeat`` command: ``extract``, ``serve``, ``eval``, ``train``, ``info``, ``export``."""
 
 from __future__ import annotations
 
@@ -66,6 +66,21 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export(args: argparse.Namespace) -> int:
+    from . import GLFeat
+    from .onnx import INPUT_NAME, OUTPUT_NAMES, export_onnx
+
+    model = GLFeat.from_pretrained(args.weights, device="cpu")
+    try:
+        path = export_onnx(model, args.out, opset=args.opset)
+    except ImportError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    summary = {"out": str(path), "weights": model.weights_name, "opset": args.opset}
+    print(json.dumps({**summary, "inputs": [INPUT_NAME], "outputs": list(OUTPUT_NAMES)}))
+    return 0
+
+
 #: Entry-point group through which other distributions add sub-commands (glfeat-service adds ``serve``), so that the
 #: library never imports them.
 COMMANDS_GROUP = "glfeat.commands"
@@ -97,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         return train_main(argv[1:]) or 0
 
     from .config import PRESETS
+    from .onnx import DEFAULT_OPSET
 
     ap = argparse.ArgumentParser(prog="glfeat", description="GLFeat local features")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -110,6 +126,13 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--weights", default="default", help="shipped name or checkpoint path")
         p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
         p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    export = sub.add_parser("export", help="the network for another runtime").add_subparsers(
+        dest="format", required=True
+    )
+    onnx = export.add_parser("onnx", help="an ONNX file of the network up to its fusion levels (docs/onnx.md)")
+    onnx.add_argument("out", type=Path, help="the .onnx file to write")
+    onnx.add_argument("--weights", default="default", help="shipped name or checkpoint path")
+    onnx.add_argument("--opset", type=int, default=DEFAULT_OPSET, help=f"ONNX opset (default {DEFAULT_OPSET})")
     sub.add_parser("serve", help="run the HTTP service (see `glfeat serve --help`)")
     sub.add_parser("eval", help="HPatches / pose evaluation (see `glfeat eval --help`)")
     sub.add_parser("train", help="train with the paper's scheme (see `glfeat train --help`)")
@@ -117,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     from .model import WeightsNotFoundError
 
     try:
-        return {"extract": _extract, "info": _info}[args.command](args)
+        return {"extract": _extract, "info": _info, "export": _export}[args.command](args)
     except WeightsNotFoundError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

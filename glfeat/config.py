@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from glfeat_contract.options import PRESETS as PRESET_OPTIONS
 from glfeat_contract.options import ExtractOptions, OptionError, check_all, preset_options
 
-PRECISIONS = ("float32", "float16", "bfloat16")
+PRECISIONS = ("auto", "float32", "float16", "bfloat16")
 
 
 @dataclass(frozen=True)
@@ -76,11 +76,12 @@ class ExtractConfig(_OptionFields):
 
     Attributes:
         subpixel_temperature: temperature of the sub-pixel soft-argmax, on the score scale.
-        precision: ``float32`` (default), ``float16`` (CUDA only) or ``bfloat16`` (CPU or CUDA).
+        precision: ``auto`` (default: float16 on CUDA, bfloat16 on CPUs that compute it natively, else float32; see
+            :mod:`glfeat.precision`), ``float32`` (the exact reference), ``float16`` (CUDA only) or ``bfloat16``.
     """
 
     subpixel_temperature: float = 0.1
-    precision: str = "float32"
+    precision: str = "auto"
 
     def __post_init__(self) -> None:
         if self.max_keypoints is None:

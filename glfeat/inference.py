@@ -236,30 +236,66 @@ def fast_descriptors(net: GLFeatNet, levels: list[torch.Tensor], index: int, key
     Returns:
         (N, D) float32 unit vectors.
     """
-    full_h, full_w = levels[0].shape[-2:]
     if keypoints.shape[0] == 0:
         return keypoints.new_zeros((0, net.config.descriptor_dim), dtype=torch.float32)
+    taps = _level_taps(levels, keypoints)
+    mixed = torch.cat([_mix(level[index], idx, wts) for level, (idx, wts) in zip(levels, taps, strict=True)], dim=1)
+    return _project(net, mixed)
+
+
+def describe_batch(
+    net: GLFeatNet, levels: list[torch.Tensor], image: torch.Tensor, keypoints: torch.Tensor, counts: list[int]
+) -> torch.Tensor:
+    """:func:`fast_descriptors` of the keypoints of a whole batch (as :func:`detect_batch` returns them): one
+    gather per level over the batch; the head's projection per image, so that each image's descriptors equal
+    ``fast_descriptors`` of that image alone.
+
+    Args:
+        image: (N,) int64 index in ``levels`` of each keypoint's image, in increasing order.
+        keypoints: (N, 2) float (x, y) in network-input pixels.
+        counts: keypoints per image (their sum is N).
+
+    Returns:
+        (N, D) float32 unit vectors.
+    """
+    if keypoints.shape[0] == 0:
+        return keypoints.new_zeros((0, net.config.descriptor_dim), dtype=torch.float32)
+    mixed = []
+    for level, (idx, wts) in zip(levels, _level_taps(levels, keypoints), strict=True):
+        n, c, h, w = level.shape
+        table = level.permute(0, 2, 3, 1).reshape(n * h * w, c)  # a view of a channels-last map
+        bags = (idx + image[None] * (h * w)).t().contiguous()
+        mixed.append(F.embedding_bag(bags, table, per_sample_weights=wts.t().to(table.dtype).contiguous(), mode="sum"))
+    mixed = torch.cat(mixed, dim=1)
+    return torch.cat([_project(net, part) for part in torch.split(mixed, counts)])
+
+
+def _level_taps(levels: list[torch.Tensor], keypoints: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """For each level, the flat pixel indices (K, N) in that level's (h, w) grid and bilinear weights (K, N) that
+    sampling the dense map at the keypoints reads: 4 taps at full resolution, at most 9 on a coarser level."""
+    full_h, full_w = levels[0].shape[-2:]
     xy = keypoints.float()
     x = xy[:, 0].clamp(0, full_w - 1)
     y = xy[:, 1].clamp(0, full_h - 1)
     x0, y0 = x.floor(), y.floor()
     fx, fy = x - x0, y - y0
     x1, y1 = (x0 + 1).clamp(max=full_w - 1), (y0 + 1).clamp(max=full_h - 1)
-    mixed = []
+    taps = []
     for li, level in enumerate(levels):
-        feat = level[index]
-        h, w = feat.shape[-2:]
+        h, w = level.shape[-2:]
         if li == 0:
-            idx, wts = _corners(x, y, w, h)
-        else:
-            sx = (w - 1) / (full_w - 1) if full_w > 1 else 0.0
-            sy = (h - 1) / (full_h - 1) if full_h > 1 else 0.0
-            cols, wx = _coarse_taps(x0, 1 - fx, x1, fx, sx, w)
-            rows, wy = _coarse_taps(y0, 1 - fy, y1, fy, sy, h)
-            idx = (rows[:, None] * w + cols[None]).reshape(9, -1)
-            wts = (wy[:, None] * wx[None]).reshape(9, -1)
-        mixed.append(_mix(feat, idx, wts))
-    mixed = torch.cat(mixed, dim=1)  # (N, 4 * fusion_channels) in the levels' dtype
+            taps.append(_corners(x, y, w, h))
+            continue
+        sx = (w - 1) / (full_w - 1) if full_w > 1 else 0.0
+        sy = (h - 1) / (full_h - 1) if full_h > 1 else 0.0
+        cols, wx = _coarse_taps(x0, 1 - fx, x1, fx, sx, w)
+        rows, wy = _coarse_taps(y0, 1 - fy, y1, fy, sy, h)
+        taps.append(((rows[:, None] * w + cols[None]).reshape(9, -1), (wy[:, None] * wx[None]).reshape(9, -1)))
+    return taps
+
+
+def _project(net: GLFeatNet, mixed: torch.Tensor) -> torch.Tensor:
+    """The head's descriptor rows applied to mixed level features (N, 4 * fusion_channels): (N, D) unit vectors."""
     head = net.convhead2.weight[: net.config.descriptor_dim, :, 0, 0].to(mixed.dtype)
     return F.normalize((mixed @ head.t()).float(), dim=-1)
 
@@ -271,15 +307,20 @@ def dense_descriptors(raw: torch.Tensor, keypoints: torch.Tensor) -> torch.Tenso
     return F.normalize(bilinear(raw, keypoints), dim=-1)
 
 
-def detect(logits: torch.Tensor, config: ExtractConfig) -> tuple[torch.Tensor, torch.Tensor]:
+def detect(
+    logits: torch.Tensor, config: ExtractConfig, probs: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Keypoints of one score map: NMS, border removal, threshold, top-k, optional sub-pixel refinement.
 
     NMS and ranking use the logits: ``sigmoid`` is monotonic, so the order is the same, but in float32 it rounds to
     exactly 1.0 above a logit of ~16.6, and trained detectors push their best logits there; ranking on the rounded
     scores would tie whole patches. Threshold, returned scores and the sub-pixel soft-argmax use ``sigmoid(logits)``.
+    Equal logits rank in raster order (the sort is stable), so the result does not depend on the sort's algorithm.
 
     Args:
         logits: (H, W) score logits of the (unpadded) image.
+        probs: ``sigmoid(logits)`` when the caller has it (the batched path computes it once for a whole batch;
+            passing the same map makes both paths read identical scores).
 
     Returns:
         keypoints (N, 2) float32 (x, y) in pixels of that map, and their scores (N,) in [0, 1], best first.
@@ -287,6 +328,7 @@ def detect(logits: torch.Tensor, config: ExtractConfig) -> tuple[torch.Tensor, t
     h, w = logits.shape
     r = config.nms_radius
     s = logits.float()
+    probs = torch.sigmoid(s) if probs is None else probs.float()
     peaks = s == _window_max(s, r) if r > 0 else torch.ones_like(s, dtype=torch.bool)
     b = config.remove_borders
     if b > 0:
@@ -294,22 +336,85 @@ def detect(logits: torch.Tensor, config: ExtractConfig) -> tuple[torch.Tensor, t
         peaks[-b:] = False
         peaks[:, :b] = False
         peaks[:, -b:] = False
-    ys, xs = torch.nonzero(peaks, as_tuple=True)
-    vals = s[ys, xs]
     if config.detection_threshold > 0:
-        keep = torch.sigmoid(vals) > config.detection_threshold
-        ys, xs, vals = ys[keep], xs[keep], vals[keep]
-    if config.keypoint_limit is not None and vals.numel() > config.keypoint_limit:
-        vals, order = torch.topk(vals, config.keypoint_limit)
-    else:
-        vals, order = torch.sort(vals, descending=True)
+        peaks &= probs > config.detection_threshold
+    ys, xs = torch.nonzero(peaks, as_tuple=True)
+    order = torch.sort(s[ys, xs], descending=True, stable=True).indices[: config.keypoint_limit]
     ys, xs = ys[order], xs[order]
     kp = torch.stack([xs, ys], dim=-1).float()
     if config.subpixel and r > 0 and kp.shape[0] > 0:
-        kp = kp + _soft_argmax_offsets(s, xs, ys, r, config.subpixel_temperature)
+        padded = F.pad(probs, (r, r, r, r))  # outside the map: score 0
+        kp = kp + _soft_argmax_offsets(padded.reshape(-1), w + 2 * r, ys, xs, r, config.subpixel_temperature)
         kp[:, 0].clamp_(0, w - 1)
         kp[:, 1].clamp_(0, h - 1)
-    return kp, torch.sigmoid(vals)
+    return kp, probs[ys, xs]
+
+
+def detection_key(config: ExtractConfig) -> tuple:
+    """The options that :func:`detect_batch` needs to be shared by a batch's images."""
+    return (
+        config.nms_radius,
+        config.remove_borders,
+        config.detection_threshold,
+        config.keypoint_limit,
+        config.subpixel,
+        config.subpixel_temperature,
+    )
+
+
+def detect_batch(
+    logits: torch.Tensor, sizes: list[tuple[int, int]], config: ExtractConfig, probs: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`detect` for a whole padded batch in a few tensor ops on its device, with no host synchronisation
+    besides the one ``nonzero`` needs for its size.
+
+    Each image ``b`` is the top-left ``sizes[b]`` of its map; the rest of the map is padding and never yields a
+    keypoint nor enters a window. Every image gets the same result as :func:`detect` of its own crop given the same
+    ``probs`` (``tests/test_detect_batch.py``).
+
+    Args:
+        logits: (B, H, W) score logits of a padded batch.
+        sizes: ``(height, width)`` of each image, at most ``(H, W)``.
+        config: the detection options, shared by the batch (:func:`detection_key`).
+        probs: ``sigmoid(logits)`` when the caller has it.
+
+    Returns:
+        ``(image, keypoints, scores)``: the image index (N,) int64, in increasing order; keypoints (N, 2) float32
+        (x, y); scores (N,) float32, best first within each image.
+    """
+    n, H, W = logits.shape
+    dev = logits.device
+    r, b = config.nms_radius, config.remove_borders
+    s = logits.float()
+    probs = torch.sigmoid(s) if probs is None else probs.float()
+    hs = torch.tensor([h for h, _ in sizes], device=dev)[:, None, None]
+    ws = torch.tensor([w for _, w in sizes], device=dev)[:, None, None]
+    rows = torch.arange(H, device=dev)[None, :, None]
+    cols = torch.arange(W, device=dev)[None, None, :]
+    inside = (rows < hs) & (cols < ws)
+    s = s.masked_fill(~inside, -math.inf)
+    peaks = s == F.max_pool2d(s[:, None], 2 * r + 1, stride=1, padding=r)[:, 0] if r > 0 else inside.clone()
+    peaks &= (rows >= b) & (rows < hs - b) & (cols >= b) & (cols < ws - b)
+    if config.detection_threshold > 0:
+        peaks &= probs > config.detection_threshold
+    image, ys, xs = torch.nonzero(peaks, as_tuple=True)  # raster order within each image
+    vals = s[image, ys, xs]
+    order = torch.sort(vals, descending=True, stable=True).indices
+    order = order[torch.sort(image[order], stable=True).indices]  # by image, best first, ties in raster order
+    image, ys, xs = image[order], ys[order], xs[order]
+    if config.keypoint_limit is not None:
+        counts = torch.bincount(image, minlength=n)
+        starts = torch.cumsum(counts, 0) - counts
+        keep = torch.arange(image.shape[0], device=dev) - starts[image] < config.keypoint_limit
+        image, ys, xs = image[keep], ys[keep], xs[keep]
+    kp = torch.stack([xs, ys], dim=-1).float()
+    if config.subpixel and r > 0 and kp.shape[0] > 0:
+        padded = F.pad(probs.masked_fill(~inside, 0.0), (r, r, r, r))
+        flat_ys = image * (H + 2 * r) + ys  # rows of the stacked padded maps
+        kp = kp + _soft_argmax_offsets(padded.reshape(-1), W + 2 * r, flat_ys, xs, r, config.subpixel_temperature)
+        kp = torch.maximum(kp, kp.new_zeros(()))
+        kp = torch.minimum(kp, torch.stack([ws.flatten()[image] - 1, hs.flatten()[image] - 1], dim=-1).float())
+    return image, kp, probs[image, ys, xs]
 
 
 def _window_max(s: torch.Tensor, r: int) -> torch.Tensor:
@@ -325,23 +430,22 @@ def _window_max(s: torch.Tensor, r: int) -> torch.Tensor:
     return F.max_pool2d(s[None, None], 2 * r + 1, stride=1, padding=r)[0, 0]
 
 
-def _soft_argmax_offsets(logits: torch.Tensor, xs: torch.Tensor, ys: torch.Tensor, r: int, t: float) -> torch.Tensor:
-    """Soft-argmax (temperature t) of the scores ``sigmoid(logits)`` in each peak's (2r+1)^2 window, as an (x, y)
-    offset (N, 2). Pixels outside the map count as score 0. Only the windows are read (one flat gather)."""
-    h, w = logits.shape
-    inside = bool((xs.min() >= r) & (ys.min() >= r) & (xs.max() < w - r) & (ys.max() < h - r))
-    if inside:  # the usual case (remove_borders >= r): no padded copy of the map
-        flat, pw = logits.reshape(-1), w
-        xs_p, ys_p = xs - r, ys - r
-    else:
-        flat, pw = F.pad(logits, (r, r, r, r), value=-math.inf).reshape(-1), w + 2 * r
-        xs_p, ys_p = xs, ys
-    d = torch.arange(2 * r + 1, device=logits.device)
-    window = (d[:, None] * pw + d[None]).reshape(-1)  # (K,) flat offsets from the window's top-left pixel
-    patch = torch.sigmoid(flat[(ys_p * pw + xs_p)[:, None] + window[None]])  # (N, K)
+def _soft_argmax_offsets(
+    flat: torch.Tensor, pitch: int, ys: torch.Tensor, xs: torch.Tensor, r: int, t: float
+) -> torch.Tensor:
+    """Soft-argmax (temperature t) of the scores in each peak's (2r+1)^2 window, as an (x, y) offset (N, 2).
+
+    ``flat`` is a score map padded by ``r`` on every side with zeros (outside the image: score 0), flattened with
+    row ``pitch``; ``(xs, ys)`` are the peaks in unpadded pixels. Only the windows are read (one flat gather); each
+    row is reduced on its own, so a peak's offset does not depend on the other peaks computed with it.
+    """
+    d = torch.arange(2 * r + 1, device=flat.device)
+    window = (d[:, None] * pitch + d[None]).reshape(-1)  # (K,) flat offsets from the window's top-left pixel
+    patch = flat[(ys * pitch + xs)[:, None] + window[None]]  # (N, K)
     weight = torch.softmax((patch - patch.max(dim=1, keepdim=True).values) / t, dim=1)
-    offsets = torch.stack(torch.meshgrid(d - r, d - r, indexing="xy"), dim=-1).reshape(-1, 2)  # (K, 2): (dx, dy)
-    return weight @ offsets.to(weight.dtype)
+    dx = (d - r).to(weight.dtype).repeat(2 * r + 1)  # (K,): the window's x offsets, row by row
+    dy = (d - r).to(weight.dtype).repeat_interleave(2 * r + 1)
+    return torch.stack([(weight * dx).sum(1), (weight * dy).sum(1)], dim=-1)
 
 
 def map_to_original(keypoints: torch.Tensor, scale: tuple[float, float]) -> torch.Tensor:

@@ -15,6 +15,8 @@ import torch
 
 from . import fused
 from . import inference as inf
+from . import precision as precisions
+from .allocator import retain_unless_disabled
 from .config import ExtractConfig, GLFeatConfig
 from .features import Features
 from .network import DenseMaps, GLFeatNet
@@ -102,6 +104,12 @@ class GLFeat(GLFeatNet):
     return keypoints and descriptors by the fast path.
     """
 
+    #: torch intra-op threads of each CPU extraction call (``None``: the process's ``torch.get_num_threads()``).
+    #: One by default: the network's small convolutions gain little from a second thread (about 1.1x on two cores)
+    #: and OpenMP's threads stall when another process holds a core (0.2x); batches use one worker per core
+    #: instead (``extract_batch(workers=...)``). Measured in ``docs/benchmarks.md#threads``.
+    cpu_threads: int | None = 1
+
     def __init__(self, config: GLFeatConfig | None = None) -> None:
         super().__init__(config)
         self.eval()
@@ -109,18 +117,40 @@ class GLFeat(GLFeatNet):
 
     # ------------------------------------------------------------------ loading
     @classmethod
-    def from_pretrained(cls, weights: str | Path = "default", device: str | torch.device | None = None) -> GLFeat:
+    def from_pretrained(
+        cls,
+        weights: str | Path = "default",
+        device: str | torch.device | None = None,
+        backend: str = "torch",
+        onnx_path: str | Path | None = None,
+        providers: Sequence[str | tuple[str, dict]] | None = None,
+    ) -> GLFeat:
         """Load shipped or local weights strictly.
 
         Args:
             weights: a name in ``SHIPPED_WEIGHTS`` or the path of a GLFeat checkpoint (``glfeat.training`` writes
                 them) or of an ALIKE-N state dict (loaded with GEM off).
-            device: defaults to CUDA when available, else CPU.
+            device: defaults to CUDA when available, else CPU. On the CPU, loading also keeps freed heap memory
+                in the process for the next image (:func:`glfeat.allocator.retain_freed_memory`, process-wide;
+                ``GLFEAT_RETAIN_FREED_MEMORY=0`` leaves glibc's defaults).
+            backend: what computes the four fusion levels: ``torch``, or ``onnxruntime`` (float32, the ``onnx``
+                extra; see :func:`glfeat.onnx.use_onnxruntime`). Detection and description are the same code.
+            onnx_path: with ``onnxruntime``, the exported file of these weights (exported there when missing);
+                default: a file in the user cache (:func:`glfeat.onnx.cached_export`).
+            providers: with ``onnxruntime``, its execution providers (default ``["CPUExecutionProvider"]``).
 
         Raises:
             WeightsNotFoundError: unknown name or missing file.
             RuntimeError: the checkpoint does not match the architecture (strict loading).
+            ValueError: an unknown backend, or an ``onnx_path`` exported from other weights.
+            ImportError: ``onnxruntime`` without the ``onnx`` extra installed.
         """
+        from . import onnx
+
+        if backend not in onnx.BACKENDS:
+            raise ValueError(f"backend must be one of {onnx.BACKENDS}, got {backend!r}")
+        if backend == "torch" and (onnx_path is not None or providers is not None):
+            raise ValueError("onnx_path and providers are options of backend='onnxruntime'")
         path = _resolve_weights(weights)
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
         if isinstance(ckpt, dict) and ckpt.get("format") == CHECKPOINT_FORMAT:
@@ -132,7 +162,12 @@ class GLFeat(GLFeatNet):
         else:
             raise RuntimeError(f"{path} is neither a GLFeat checkpoint ({CHECKPOINT_FORMAT}) nor an ALIKE-N state dict")
         device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-        return model.to(device).eval()
+        model = model.to(device).eval()
+        if model.device.type == "cpu":
+            retain_unless_disabled()  # CPU inference reuses warm heap pages instead of faulting fresh ones in
+        if backend == "onnxruntime":
+            onnx.use_onnxruntime(model, onnx_path, providers)
+        return model
 
     @classmethod
     def from_alike_state_dict(cls, state_dict: dict[str, torch.Tensor], gem: bool = False) -> GLFeat:
@@ -183,15 +218,19 @@ class GLFeat(GLFeatNet):
         max_keypoints: int = DEFAULT_MAX_KEYPOINTS,
         config: ExtractConfig | None = None,
         batch_size: int = 8,
-        workers: int = 1,
+        workers: int | None = None,
         **options,
     ) -> list[Features]:
         """:meth:`extract` for several images of any sizes; each result equals ``extract`` of that image alone.
 
         Images whose network input (after resize and padding to a multiple of 32) has the same size run through the
         network together, at most ``batch_size`` at a time. ``workers`` > 1 runs that many groups at once in threads
-        (see :meth:`extract_prepared`).
+        (see :meth:`extract_prepared`); by default one per :attr:`cpu_threads` of the process's torch threads on
+        the CPU (one per core), one on CUDA.
         """
+        if workers is None:
+            per_worker = self.cpu_threads or torch.get_num_threads()
+            workers = max(1, torch.get_num_threads() // per_worker) if self.device.type == "cpu" else 1
         cfg = _merge_config(config, max_keypoints, options)
         if isinstance(images, torch.Tensor) and images.ndim == 4:
             images = list(images)
@@ -222,7 +261,11 @@ class GLFeat(GLFeatNet):
         return prepared_at_scales(tensor, scale, size, cfg)
 
     def extract_prepared(
-        self, items: Sequence[PreparedImage], workers: int = 1, batch_size: int | None = None
+        self,
+        items: Sequence[PreparedImage],
+        workers: int = 1,
+        batch_size: int | None = None,
+        output_device: str | torch.device | None = None,
     ) -> list[Features]:
         """Features of prepared images; each equals :meth:`extract` of that image alone with its own config.
 
@@ -236,13 +279,15 @@ class GLFeat(GLFeatNet):
                 with one worker per core gives more images/s than intra-op threads over one batch (small
                 convolutions scale poorly across threads and stall when a core is shared); on CUDA keep 1.
             batch_size: most images in one network call (``None``: no limit).
+            output_device: where the features go (``None``: the model's device). With batched detection (CUDA),
+                each network call's features come over in one transfer.
         """
         originals = list(items)
         owners = [i for i, p in enumerate(originals) for _ in p.units]
         items = [u for p in originals for u in p.units]
         groups: dict[tuple[int, int, str], list[int]] = {}
         for i, p in enumerate(items):
-            groups.setdefault((*p.key, p.config.precision), []).append(i)
+            groups.setdefault((*p.key, self.resolve_precision(p.config.precision)), []).append(i)
         step = batch_size or len(items) or 1
         idx_groups = [idx[s : s + step] for idx in groups.values() for s in range(0, len(idx), step)]
         if workers > 1 and len(idx_groups) < workers:  # split large groups so that every worker has work
@@ -251,7 +296,13 @@ class GLFeat(GLFeatNet):
                 n = max(1, min(len(idx), workers // len(idx_groups)))
                 split += [idx[k::n] for k in range(n)]
             idx_groups = split
-        outs = self._map(lambda idx: self._run_group([items[i] for i in idx]), idx_groups, workers)
+        dest = None if output_device is None else torch.device(output_device)
+
+        def run(idx: list[int]) -> list[Features]:
+            with self._cpu_thread_scope():
+                return self._run_group([items[i] for i in idx], dest)
+
+        outs = self._map(run, idx_groups, workers)
         results: list[Features | None] = [None] * len(items)
         for idx, out in zip(idx_groups, outs, strict=True):
             for i, f in zip(idx, out, strict=True):
@@ -260,6 +311,20 @@ class GLFeat(GLFeatNet):
         for owner, f in zip(owners, results, strict=True):
             per_item.setdefault(owner, []).append(f)  # type: ignore[arg-type]
         return [merge_scales(fs, originals[i].config.keypoint_limit) for i, fs in sorted(per_item.items())]
+
+    @contextlib.contextmanager
+    def _cpu_thread_scope(self):
+        """The calling thread runs with :attr:`cpu_threads` torch threads on the CPU, and with its own afterwards."""
+        n = self.cpu_threads
+        before = torch.get_num_threads()
+        if n is None or n == before or self.device.type != "cpu":
+            yield
+            return
+        torch.set_num_threads(n)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(before)
 
     def _map(self, fn, jobs: list, workers: int) -> list:
         if workers <= 1 or len(jobs) <= 1:
@@ -272,21 +337,66 @@ class GLFeat(GLFeatNet):
             self.__dict__["_pool"] = (workers, pool)
         return list(pool.map(fn, jobs))
 
-    def _run_group(self, items: list[PreparedImage]) -> list[Features]:
-        precision = items[0].config.precision
+    def _run_group(self, items: list[PreparedImage], output_device: torch.device | None = None) -> list[Features]:
+        precision = self.resolve_precision(items[0].config.precision)
         with torch.inference_mode():
             levels = self._levels(inf.pad_batch([p.tensor for p in items]), precision)
             logits = inf.fast_logits(self, levels)
+            # each image's scores computed over its own map, so that they do not depend on the batch
+            probs = torch.sigmoid(logits) if logits.is_cuda else torch.stack([torch.sigmoid(m) for m in logits])
+            if self.batched_detection:
+                return self._detect_batch(items, levels, logits, probs, output_device)
             out = []
             for b, p in enumerate(items):
-                kp, sc = inf.detect(logits[b, : p.height, : p.width], p.config)
+                crop = (b, slice(0, p.height), slice(0, p.width))
+                kp, sc = inf.detect(logits[crop], p.config, probs[crop])
                 desc = inf.fast_descriptors(self, levels, b, kp)
-                out.append(Features(inf.map_to_original(kp, p.scale), sc, desc, p.image_size))
+                f = Features(inf.map_to_original(kp, p.scale), sc, desc, p.image_size)
+                out.append(f if output_device is None else f.to(output_device))
         return out
 
+    @property
+    def batched_detection(self) -> bool:
+        """Whether detection and description run for a whole batch at once (:func:`glfeat.inference.detect_batch`):
+        on by default on CUDA, where per-image steps would each wait for the device; on CPU the per-image steps
+        (OpenCV's dilation for the NMS) are faster. Set it to choose. Both give the same features."""
+        return self.__dict__.get("_batched_detection", self.device.type != "cpu")
+
+    @batched_detection.setter
+    def batched_detection(self, value: bool) -> None:
+        self.__dict__["_batched_detection"] = bool(value)
+
+    def _detect_batch(self, items, levels, logits, probs, output_device) -> list[Features]:
+        """Detection and description of a whole batch, images grouped by their detection options; with
+        ``output_device``, one transfer of each group's results."""
+        groups: dict[tuple, list[int]] = {}
+        for b, p in enumerate(items):
+            groups.setdefault(inf.detection_key(p.config), []).append(b)
+        out: list[Features | None] = [None] * len(items)
+        for idx in groups.values():
+            sub = idx if len(idx) < len(items) else slice(None)
+            sizes = [(items[b].height, items[b].width) for b in idx]
+            image, kp, scores = inf.detect_batch(logits[sub], sizes, items[idx[0]].config, probs[sub])
+            counts = torch.bincount(image, minlength=len(idx))
+            batch_index = image if len(idx) == len(items) else torch.tensor(idx, device=image.device)[image]
+            desc = inf.describe_batch(self, levels, batch_index, kp, counts.tolist())
+            scaled = torch.tensor([items[b].scale != (1.0, 1.0) for b in idx], device=kp.device)
+            scale = torch.tensor([items[b].scale for b in idx], device=kp.device, dtype=kp.dtype)
+            kp = torch.where(scaled[image, None], (kp + 0.5) * scale[image] - 0.5, kp)
+            rows = torch.cat([kp, scores[:, None], desc], dim=1)
+            if output_device is not None:
+                rows = rows.to(output_device)
+            for b, part in zip(idx, torch.split(rows, counts.tolist()), strict=True):
+                out[b] = Features(part[:, :2], part[:, 2], part[:, 3:], items[b].image_size)
+        return out  # type: ignore[return-value]
+
     def _levels(self, x: torch.Tensor, precision: str) -> list[torch.Tensor]:
-        """The four fusion levels for inference: the fused CPU encoder (:mod:`glfeat.fused`) in eval mode on CPU,
-        else the module under autocast."""
+        """The four fusion levels for inference: with the onnxruntime backend ONNX Runtime's (float32, whatever the
+        precision) in eval mode; else the fused CPU encoder (:mod:`glfeat.fused`) in eval mode on CPU, else the
+        module under autocast."""
+        onnx_levels = self.__dict__.get("onnx_levels")  # set by glfeat.onnx.use_onnxruntime
+        if onnx_levels is not None and not self.training:
+            return onnx_levels.levels_for(self, x)
         autocast = self._autocast(precision)  # validates the precision for this device
         dtype = torch.float32 if precision == "float32" else autocast.fast_dtype
         if not self.training and fused.supported(x.device, dtype):
@@ -295,12 +405,26 @@ class GLFeat(GLFeatNet):
             # channels_last halves the encoder's time on CPU (oneDNN) and is neutral on CUDA
             return self.levels(x.contiguous(memory_format=torch.channels_last))
 
+    def resolve_precision(self, precision: str = "auto") -> str:
+        """The precision that ``precision`` runs at on this model's device (``auto``: see :mod:`glfeat.precision`).
+
+        Raises:
+            ValueError: an unknown precision, or float16 off CUDA.
+        """
+        if precision == "auto" and self.backend == "onnxruntime" and not self.training:
+            return "float32"  # the exported network computes float32
+        return precisions.resolve(precision, self.device)
+
+    @property
+    def backend(self) -> str:
+        """What computes the network in eval mode: ``torch``, or ``onnxruntime`` (see :mod:`glfeat.onnx`)."""
+        return "onnxruntime" if self.__dict__.get("onnx_levels") is not None else "torch"
+
     def _autocast(self, precision: str):
         device_type = self.device.type
+        precision = self.resolve_precision(precision)
         if precision == "float32":
             return contextlib.nullcontext()
-        if precision == "float16" and device_type != "cuda":
-            raise ValueError("precision float16 needs a CUDA device; use bfloat16 on CPU")
         dtype = torch.float16 if precision == "float16" else torch.bfloat16
         return torch.autocast(device_type=device_type, dtype=dtype)
 

@@ -6,6 +6,7 @@ import torch
 
 import glfeat
 from glfeat import inference as inf
+from glfeat import precision as precisions
 
 
 def _ulp_tolerance(a: np.ndarray) -> np.ndarray:
@@ -28,15 +29,15 @@ def assert_same_features(a: glfeat.Features, b: glfeat.Features, atol: float = 1
 
 @pytest.mark.parametrize("subpixel", [False, True])
 def test_fast_path_equals_dense_path_random_weights(random_model, photo_small, subpixel):
-    fast = random_model.extract(photo_small, max_keypoints=2000, subpixel=subpixel)
-    dense = random_model.extract_dense(photo_small, max_keypoints=2000, subpixel=subpixel)
+    fast = random_model.extract(photo_small, max_keypoints=2000, subpixel=subpixel, precision="float32")
+    dense = random_model.extract_dense(photo_small, max_keypoints=2000, subpixel=subpixel, precision="float32")
     assert len(fast) == 2000
     assert_same_features(fast, dense)
 
 
 def test_fast_path_equals_dense_path_real_weights(alike_model, graffiti):
-    fast = alike_model.extract(graffiti, max_keypoints=5000)
-    dense = alike_model.extract_dense(graffiti, max_keypoints=5000)
+    fast = alike_model.extract(graffiti, max_keypoints=5000, precision="float32")
+    dense = alike_model.extract_dense(graffiti, max_keypoints=5000, precision="float32")
     assert len(fast) == 5000
     assert_same_features(fast, dense)
 
@@ -176,12 +177,29 @@ def test_resize_maps_keypoints_back_to_original_pixels(alike_model, graffiti):
 
 
 def test_bfloat16_close_to_float32(alike_model, photo_small):
-    ref = alike_model.extract(photo_small, max_keypoints=1000).numpy()
+    ref = alike_model.extract(photo_small, max_keypoints=1000, precision="float32").numpy()
     low = alike_model.extract(photo_small, max_keypoints=1000, precision="bfloat16").numpy()
     assert low.descriptors.dtype == np.float32
     d = np.linalg.norm(ref.keypoints[:, None] - low.keypoints[None], axis=-1)
     near = d.min(1) < 1.0
     assert near.mean() > 0.8, f"only {near.mean():.0%} of keypoints survive bfloat16"
+
+
+def test_auto_precision_is_the_native_one_for_the_device(alike_model, photo_small):
+    """``auto`` (the default) runs bfloat16 on CPUs that compute it natively, float32 on others, float16 on CUDA."""
+    native = precisions.cpu_has_native_bfloat16()
+    assert glfeat.ExtractConfig().precision == "auto"
+    assert precisions.resolve("auto", "cpu") == ("bfloat16" if native else "float32")
+    assert precisions.resolve("auto", "cuda:0") == "float16"
+    assert precisions.resolve("float32", "cuda") == "float32"
+    with pytest.raises(ValueError, match="float16 needs a CUDA"):
+        precisions.resolve("float16", "cpu")
+    with pytest.raises(ValueError, match="auto"):
+        precisions.resolve("half", "cpu")
+    default = alike_model.extract(photo_small, max_keypoints=500)
+    explicit = alike_model.extract(photo_small, max_keypoints=500, precision=alike_model.resolve_precision())
+    assert torch.equal(default.keypoints, explicit.keypoints)
+    assert torch.equal(default.descriptors, explicit.descriptors)
 
 
 def test_invariance_to_flip_is_not_assumed_but_translation_by_32_is(alike_model, photo_small):

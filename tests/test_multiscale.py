@@ -51,8 +51,8 @@ def test_multi_scale_keeps_keypoints_of_every_scale(alike_model, graffiti):
 
 
 def test_multi_scale_fast_path_equals_dense_path(random_model, photo_small):
-    fast = random_model.extract(photo_small, max_keypoints=3000, scales=(1.0, 0.5))
-    dense = random_model.extract_dense(photo_small, max_keypoints=3000, scales=(1.0, 0.5))
+    fast = random_model.extract(photo_small, max_keypoints=3000, scales=(1.0, 0.5), precision="float32")
+    dense = random_model.extract_dense(photo_small, max_keypoints=3000, scales=(1.0, 0.5), precision="float32")
     assert_same_features(fast, dense)
 
 

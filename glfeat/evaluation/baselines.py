@@ -162,10 +162,11 @@ def _alike_n(max_keypoints, weights, device, resize, alike_weights, **options) -
 def _multiscale(name: str, factory, preset_name: str):
     """A network method (``factory``: "glfeat" or "alike-n") at the scales of a multi-scale preset."""
 
-    def build(max_keypoints, weights, device, resize, alike_weights) -> Extractor:
+    def build(max_keypoints, weights, device, resize, alike_weights, **options) -> Extractor:
         from ..config import preset
 
-        ext = factory(max_keypoints, weights, device, resize, alike_weights, scales=preset(preset_name).scales)
+        scales = preset(preset_name).scales
+        ext = factory(max_keypoints, weights, device, resize, alike_weights, scales=scales, **options)
         return Extractor(name, ext.fn, ext.descriptor_kind)
 
     return build
@@ -250,6 +251,7 @@ def build_extractor(
     device: str | None = None,
     resize: int | None = None,
     alike_weights: str | Path | None = None,
+    precision: str = "auto",
 ) -> Extractor:
     """The extractor registered as ``name`` in :data:`METHODS`.
 
@@ -261,6 +263,7 @@ def build_extractor(
         device: torch device of the networks (default: CUDA when available, else CPU).
         resize: if set, images are resized so that their long edge is this many pixels before detection;
             keypoints are still returned in original pixels.
+        precision: compute precision of the networks (:class:`glfeat.ExtractConfig`; ignored by OpenCV's).
 
     Raises:
         ValueError: unknown name (the message lists :data:`METHODS`).
@@ -273,7 +276,8 @@ def build_extractor(
         raise ValueError(f"max_keypoints must be a positive int or None, got {max_keypoints!r}")
     if resize is not None and (isinstance(resize, bool) or int(resize) < 32):
         raise ValueError(f"resize must be None or an int >= 32 (long edge in pixels), got {resize!r}")
-    return METHODS[name](max_keypoints, weights, device, resize, alike_weights)
+    options = {"precision": precision} if name.startswith(("glfeat", "alike-n")) else {}  # the networks
+    return METHODS[name](max_keypoints, weights, device, resize, alike_weights, **options)
 
 
 def build_extractors(names: Iterable[str], **kwargs) -> dict[str, Extractor]:

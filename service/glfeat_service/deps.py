@@ -126,7 +126,7 @@ def extract_config(options: ExtractOptions, runtime: Runtime, max_keypoints_limi
     s = runtime.settings
     limit = max_keypoints_limit or s.max_keypoints_limit
     try:
-        config = ExtractConfig.from_options(options, precision=s.precision)
+        config = ExtractConfig.from_options(options, precision=runtime.precision)
     except (TypeError, ValueError) as err:
         raise bad_parameter(getattr(err, "name", "options"), str(err)) from None
     if config.max_keypoints == 0 or config.max_keypoints > limit:

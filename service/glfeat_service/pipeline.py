@@ -44,7 +44,7 @@ def predict(
 
     The batch runs as network calls of at most ``network_batch_size`` images, ``workers`` of them at once.
     """
-    out = model.extract_prepared(items, workers=workers, batch_size=network_batch_size)
+    out = model.extract_prepared(items, workers=workers, batch_size=network_batch_size, output_device="cpu")
     return [f.numpy() for f in out]
 
 

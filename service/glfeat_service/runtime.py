@@ -42,16 +42,28 @@ class StartupError(RuntimeError):
 
 
 def load_model(settings: Settings) -> glfeat.GLFeat:
-    """The model the settings ask for, on the chosen device (CUDA when available and not told otherwise)."""
-    device = settings.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    """The model the settings ask for, on the chosen device (CUDA when available and not told otherwise, for the
+    torch backend), its levels computed by the chosen backend."""
+    onnxruntime = settings.backend == "onnxruntime"
+    device = settings.device or ("cuda" if torch.cuda.is_available() and not onnxruntime else "cpu")
     try:
-        return glfeat.GLFeat.from_pretrained(settings.weights, device=device)
+        return glfeat.GLFeat.from_pretrained(settings.weights, device=device, backend=settings.backend)
+    except ImportError as err:  # onnxruntime without the library's onnx extra
+        raise StartupError(str(err)) from None
     except glfeat.WeightsNotFoundError as err:
         if settings.weights == "default" and settings.allow_random_weights:
             log.warning("no shipped weights: serving a RANDOMLY INITIALISED model (GLFEAT_ALLOW_RANDOM_WEIGHTS=1)")
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(0)
-                return glfeat.GLFeat().to(device).eval()
+                model = glfeat.GLFeat().to(device).eval()
+            if onnxruntime:
+                from glfeat.onnx import use_onnxruntime
+
+                try:
+                    use_onnxruntime(model)
+                except ImportError as import_err:
+                    raise StartupError(str(import_err)) from None
+            return model
         raise StartupError(
             f"{err}. Set GLFEAT_WEIGHTS (or --weights) to a checkpoint path, or GLFEAT_ALLOW_RANDOM_WEIGHTS=1 "
             "(--allow-random-weights) to serve a randomly initialised model for development; its features are "
@@ -108,6 +120,7 @@ class Runtime:
         self.network_batch_size: int | None = None
         self.torch_threads = 0
         self._threads_before = 0
+        self.precision = settings.precision  # resolved on the model's device in setup
 
     # ----------------------------------------------------------------------------------------------- lifecycle
     def setup(self) -> None:
@@ -127,12 +140,15 @@ class Runtime:
             self.network_batch_size = s.network_batch_size or 1
         threads = s.torch_threads or max(1, cores // self.inference_workers)
         torch.set_num_threads(threads)  # applies to every thread's first parallel region from now on
+        self.model.cpu_threads = threads  # each extraction call on the CPU runs with these
         self.torch_threads = threads
-        if s.precision == "float16" and self.model.device.type != "cuda":
-            raise StartupError("precision float16 needs a CUDA device; use bfloat16 or float32 on CPU")
+        try:
+            self.precision = self.model.resolve_precision(s.precision)
+        except ValueError as err:
+            raise StartupError(str(err)) from None
         self.model_info = {"name": "glfeat", "weights": self.model.weights_name, "version": glfeat.__version__}
         self.metrics.model_info.info(
-            {**self.model_info, "device": str(self.model.device), "precision": s.precision,
+            {**self.model_info, "device": str(self.model.device), "precision": self.precision,
              "wire_version": str(wire.WIRE_VERSION)}
         )  # fmt: skip
         init = functools.partial(lower_thread_priority, s.worker_nice)
@@ -170,7 +186,7 @@ class Runtime:
                 return
             self.state = "ready"
             self.metrics.ready.set(1)
-            log.info("ready: %s on %s (%s)", self.model_info["weights"], self.model.device, self.settings.precision)
+            log.info("ready: %s on %s (%s)", self.model_info["weights"], self.model.device, self.precision)
         except Exception:
             self.state = "failed: the warm-up pass raised an error (see the service log)"
             log.exception("warm-up failed; /readyz stays 503")
@@ -197,7 +213,7 @@ class Runtime:
     # ------------------------------------------------------------------------------------------------- steps
     def config(self, **options) -> ExtractConfig:
         """Extraction options of a request on top of the defaults, with the server's precision."""
-        return ExtractConfig(precision=self.settings.precision).replace(**options)
+        return ExtractConfig(precision=self.precision).replace(**options)
 
     async def in_pool(self, fn, *args, deadline: float):
         """Run ``fn(*args)`` in the worker pool, at most until ``deadline`` (504 after)."""

@@ -29,7 +29,16 @@ class Settings(BaseSettings):
         "library (development builds only)",
     )
     device: str | None = Field(None, description="cpu, cuda or cuda:N (default: cuda when available)")
-    precision: Literal["float32", "float16", "bfloat16"] = "float32"
+    precision: Literal["auto", "float32", "float16", "bfloat16"] = Field(
+        "auto",
+        description="compute precision (auto: float16 on CUDA, bfloat16 on CPUs that compute it natively, else "
+        "float32; float32 is the exact reference)",
+    )
+    backend: Literal["torch", "onnxruntime"] = Field(
+        "torch",
+        description="what computes the network's fusion levels: torch, or onnxruntime (float32, on the CPU; needs "
+        "the library's onnx extra); detection and description are the same code either way",
+    )
     torch_threads: int | None = Field(
         None, ge=1, description="torch intra-op CPU threads (default: torch's, divided among the inference workers)"
     )
@@ -118,6 +127,10 @@ class Settings(BaseSettings):
     def _check(self) -> Settings:
         if self.precision == "float16" and self.device is not None and not self.device.startswith("cuda"):
             raise ValueError("precision float16 needs a CUDA device; use bfloat16 or float32 on CPU")
+        if self.backend == "onnxruntime" and self.precision in ("float16", "bfloat16"):
+            raise ValueError("backend onnxruntime computes float32; use precision float32 or auto")
+        if self.backend == "onnxruntime" and self.device is not None and self.device != "cpu":
+            raise ValueError("backend onnxruntime runs on the CPU; use device cpu (or leave it unset)")
         return self
 
     @property

@@ -35,7 +35,7 @@ def test_health_ready_info(client, model):
     info = client.get("/info").json()
     assert info["model"]["parameters"] == glfeat.count_parameters(model)
     assert info["model"]["weights"] == "random" and info["model"]["version"] == glfeat.__version__
-    assert info["device"] == "cpu" and info["precision"] == "float32"
+    assert info["device"] == "cpu" and info["precision"] == model.resolve_precision("auto")
     assert info["batching"]["max_batch_size"] == 8 and info["batching"]["max_delay_ms"] == 2.0
     assert info["wire_version"] == wire.WIRE_VERSION
     assert set(info["presets"]) == set(glfeat.PRESETS)
@@ -293,12 +293,11 @@ def test_real_weights_match_a_real_homography_pair():
     model = glfeat.GLFeat.from_pretrained(path, device="cpu")
     data0, data1 = (seq / "1.png").read_bytes(), (seq / "2.png").read_bytes()
     h_true = np.loadtxt(seq / "H_1_2")
-    with serve(Settings(max_delay_ms=1.0), model=model) as client:
+    with serve(Settings(max_delay_ms=1.0, precision="float32"), model=model) as client:
         assert client.get("/info").json()["model"]["weights"] == "alike-n"
         r = client.post("/extract?resize=320&max_keypoints=1000", content=data0, headers={"content-type": "image/png"})
-        assert_same_features(
-            wire.decode_extract(r.content), model.extract(decoded(data0), resize=320, max_keypoints=1000).numpy()
-        )
+        reference = model.extract(decoded(data0), resize=320, max_keypoints=1000, precision="float32")
+        assert_same_features(wire.decode_extract(r.content), reference.numpy())
         files = {"image0": ("1.png", data0, "image/png"), "image1": ("2.png", data1, "image/png")}
         r = client.post("/match?resize=320&max_keypoints=1000&geometry=homography&ratio=0.95", files=files)
     assert r.status_code == 200, r.text

@@ -24,9 +24,11 @@ from .test_uvicorn import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 GRACE_S = 3.0
-#: One slow request (about 2 s here): several images in one /extract/batch, two per network call, one torch thread.
+#: One slow request (about 2 s here): several images in one /extract/batch, two per network call, one torch thread,
+#: float32.
 SLOW_IMAGES = 8
-FLAGS = ("--allow-random-weights", "--torch-threads", "1", "--inference-workers", "1", "--max-batch-size", "2")
+FLAGS = ("--allow-random-weights", "--torch-threads", "1", "--inference-workers", "1", "--max-batch-size", "2",
+         "--precision", "float32")  # fmt: skip
 
 
 class Server:

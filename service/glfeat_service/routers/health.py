@@ -59,7 +59,8 @@ async def info(runtime: RuntimeDep) -> dict:
             "descriptor_dim": model.config.descriptor_dim if model is not None else None,
         },
         "device": str(model.device) if model is not None else None,
-        "precision": s.precision,
+        "precision": runtime.precision,
+        "backend": model.backend if model is not None else None,
         "batching": {
             "max_batch_size": s.max_batch_size,
             "max_delay_ms": s.max_delay_ms,
