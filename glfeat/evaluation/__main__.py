@@ -1,14 +1,16 @@
 """Command line of the benchmarks.
 
     python -m glfeat.evaluation hpatches --root DIR --methods glfeat,alike-n,sift,orb --weights CKPT \\
-        --shared-weights DIR --threshold 3 --max-keypoints 5000 --json hpatches.json
+        --shared-weights DIR --threshold 3 --max-keypoints 5000 --json hpatches.json --plot
     python -m glfeat.evaluation pose --data DIR --scenes Herz-Jesus-P8 --methods sift,orb --json pose.json
 
 ``--root`` defaults to the benchmark's folder of the data root (``--data``, default ``$GLFEAT_DATA``); the alike-n
 methods read ``alike-n/alike-n.pth`` of ``--shared-weights`` (default ``$GLFEAT_SHARED_WEIGHTS``).
 
 All methods run in one invocation on the same pairs. The table goes to stdout, ``--json`` gets everything (per pair,
-per sequence / scene, per prefix, overall; infinite errors as ``null``).
+per sequence / scene, per prefix, overall; infinite errors as ``null``). ``hpatches --plot [PATH]`` draws the MMA
+curves of every method (:func:`glfeat.evaluation.plots.plot_mma`, needs matplotlib) to PATH, or without PATH next
+to the JSON file (``hpatches.json`` -> ``hpatches.png``).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import sys
 import time
 from pathlib import Path
 
+from ..config import PRECISIONS
 from ..data import DATA_ENV, SHARED_WEIGHTS_ENV, add_path_flag, alike_n_checkpoint, require_path
 from .baselines import ALIKE_METHODS, METHODS, build_extractors
 from .hpatches import HOMOGRAPHY_METHODS, evaluate_hpatches, format_hpatches_table
@@ -69,6 +72,13 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--max-keypoints", type=_positive_int, default=5000, help="per image (default 5000)")
         sp.add_argument("--resize", type=_positive_int, help="resize long edge to this many pixels before detection")
         sp.add_argument("--device", help="torch device of the networks (default: cuda if available, else cpu)")
+        sp.add_argument(
+            "--precision",
+            choices=PRECISIONS,
+            default="auto",
+            help="compute precision of the networks (default auto: float16 on CUDA, bfloat16 on CPUs with native "
+            "bfloat16, else float32)",
+        )
         sp.add_argument("--threads", type=_positive_int, help="torch and OpenCV CPU threads")
         sp.add_argument("--json", type=Path, help="write all results to this JSON file")
         sp.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -79,6 +89,14 @@ def _parser() -> argparse.ArgumentParser:
     hp.add_argument("--threshold", type=_positive_float, default=3.0, help="pixels for Rep, MS, MMA@t, MHA@t")
     hp.add_argument("--homography-method", choices=HOMOGRAPHY_METHODS, default="ransac")
     hp.add_argument("--no-per-sequence", action="store_true", help="table without per-sequence rows")
+    hp.add_argument(
+        "--plot",
+        nargs="?",
+        const="",
+        metavar="PATH",
+        help="draw MMA against the threshold for every method to PATH (.png, .svg, .pdf; needs matplotlib); "
+        "without PATH, next to --json as .png",
+    )
     common(hp)
 
     pp = sub.add_parser("pose", help="relative-pose AUC on posed scenes (Strecha)")
@@ -110,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     _check_methods(parser, args.methods)
+    plot = _plot_path(parser, args)
     try:
         root = _benchmark_root(args)
         alike_weights = _alike_weights(args)
@@ -135,6 +154,7 @@ def main(argv: list[str] | None = None) -> int:
             device=args.device,
             resize=args.resize,
             alike_weights=alike_weights,
+            precision=args.precision,
         )
     except WeightsNotFoundError as exc:
         hint = " (pass --weights PATH or leave 'glfeat' out of --methods)" if "glfeat" in args.methods else ""
@@ -153,12 +173,31 @@ def main(argv: list[str] | None = None) -> int:
         weights=args.weights,
         resize=args.resize,
         device=args.device,
+        precision=args.precision,
         threads=args.threads,
         wall_seconds=elapsed,
         versions={"python": platform.python_version(), "torch": torch.__version__, "opencv": cv2.__version__},
     )
     _report(args, results, table, elapsed)
+    if plot is not None:
+        from .plots import plot_mma
+
+        print(f"wrote {plot_mma(_json_safe(results), plot)}")
     return 0
+
+
+def _plot_path(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Path | None:
+    """Where ``--plot`` draws (checked before the run: a bad suffix or no matplotlib fails at once), or None."""
+    if getattr(args, "plot", None) is None:
+        return None
+    if args.plot == "" and args.json is None:
+        parser.error("--plot without a PATH goes next to --json: give --json FILE or --plot PATH")
+    from .plots import check_output
+
+    try:
+        return check_output(args.json.with_suffix(".png") if args.plot == "" else args.plot)
+    except (ValueError, ImportError) as exc:
+        parser.error(str(exc))
 
 
 def _check_methods(parser: argparse.ArgumentParser, methods: list[str]) -> None:
