@@ -15,13 +15,13 @@ export GLFEAT_DATA           ?= $(abspath ../shared/data)
 export GLFEAT_SHARED_WEIGHTS ?= $(abspath ../shared/weights)
 STAMP  := $(VENV)/.installed
 
-.PHONY: install serve test lint format bench clean
+.PHONY: install serve test lint format bench gpu-check clean
 
 $(STAMP): pyproject.toml contract/pyproject.toml service/pyproject.toml clients/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q $(if $(TORCH_INDEX_URL),--index-url "$(TORCH_INDEX_URL)") "$(TORCH)"
-	$(BIN)/python -m pip install -q -e contract/ -e ".[test]" -e service/ -e "clients/[sfm]"
+	$(BIN)/python -m pip install -q -e contract/ -e ".[test]" -e service/ -e "clients/[sfm,ray,viz]"
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -42,6 +42,11 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/extract_speed.py $(ARGS)
+
+# On a machine with a CUDA device: equality, throughput, the served figures and memory in one run (about 6 minutes);
+# writes gpu-check/gpu_check.json and gpu-check/gpu_check.md.
+gpu-check: $(STAMP)
+	$(BIN)/python bench/gpu_check.py --out gpu-check $(ARGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache *.egg-info

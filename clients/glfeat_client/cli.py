@@ -1,10 +1,12 @@
 """``glfeat-client``: the client library from the shell; each command mirrors one API call.
 
     glfeat-client extract IMAGES --out features.h5 --url http://gpu0:8000 --url http://gpu1:8000 --resize 1024
+    glfeat-client extract IMAGES --out features.h5 --engine ray --ray-address auto --resize 1600  # Ray, in-process
     glfeat-client pairs features.h5 --out pairs.txt --mode sequential:10
     glfeat-client match features.h5 --pairs pairs.txt --out matches.h5 --url ...        # or --local
     glfeat-client sfm IMAGES --out DIR --url ...                                         # DIR/sparse/0: COLMAP model
     glfeat-client localize QUERY... --model DIR --url ...                                # name qw qx qy qz tx ty tz
+    glfeat-client plot a.jpg [b.jpg] --out ab.png --url ...     # or --features F.h5 [--matches M.h5] (names)
     glfeat-client info --url ...
 
 The server URLs come from ``--url`` (repeatable, or comma-separated), else ``$GLFEAT_URL``, else
@@ -79,16 +81,34 @@ def _add_client_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--concurrency", type=int, help="requests in flight (default: fills every server's batcher)")
 
 
-def _client(args):
-    from .client import GLFeatClient, RetryPolicy
+def _add_ray_flags(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``extract --engine ray`` (:func:`glfeat_client.ray_extract.extract_with_ray`)."""
+    g = parser.add_argument_group("--engine ray", "a Ray Data job: service mode with --url, else in-process mode")
+    g.add_argument("--ray-address", help="the Ray cluster (default $RAY_ADDRESS, a running local one, or a new one)")
+    g.add_argument("--ray-actors", type=int, help="actors (default: one per --url, per GPU, or per --ray-cpus CPUs)")
+    g.add_argument("--ray-shard-size", type=int, default=64, help="images per batch and per shard file (default 64)")
+    g.add_argument("--ray-keep-shards", action="store_true", help="keep the shards (OUT.shards/) once merged")
+    g.add_argument("--ray-cpus", type=float, default=1.0, help="CPUs per actor (a CPU actor's torch threads)")
+    g.add_argument("--ray-gpus", type=float, help="in-process: GPUs per actor (0.5: two per GPU; default 1 or 0)")
+    g.add_argument("--weights", default="default", help="in-process: shipped weights name or checkpoint path")
+    g.add_argument("--precision", help="in-process: compute precision (default: the library's)")
 
-    urls = args.url or [os.environ.get("GLFEAT_URL", DEFAULT_URL)]
-    retry = RetryPolicy(
+
+def _retry(args):
+    from .client import RetryPolicy
+
+    return RetryPolicy(
         attempts=max(1, args.retries),
         give_up_unreachable_s=max(0.0, args.give_up_unreachable),
         give_up_down_s=max(0.0, args.give_up_down),
     )
-    return GLFeatClient(urls, timeout=args.timeout, retry=retry, api_key=args.api_key)
+
+
+def _client(args):
+    from .client import GLFeatClient
+
+    urls = args.url or [os.environ.get("GLFEAT_URL", DEFAULT_URL)]
+    return GLFeatClient(urls, timeout=args.timeout, retry=_retry(args), api_key=args.api_key)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -105,7 +125,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("images", type=Path, help="an image folder (names: paths relative to it)")
     p.add_argument("--out", type=Path, required=True, help="the features.h5 to write or continue")
     p.add_argument("--overwrite", action="store_true", help="start the file afresh")
+    p.add_argument(
+        "--engine",
+        choices=("threads", "ray"),
+        default="threads",
+        help="threads: this process sends the requests (default); ray: a Ray Data job over a cluster",
+    )
     _add_client_flags(p)
+    _add_ray_flags(p)
     _add_option_flags(p, ExtractOptions)
 
     p = command("pairs", help="a pairs file from the names in a features.h5")
@@ -131,6 +158,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-params", help="comma-separated known parameters of that model (all images)")
     p.add_argument("--camera-mode", choices=("auto", "single", "per_image"), default="auto")
     p.add_argument("--threads", type=int, default=-1, help="COLMAP threads (-1: all cores)")
+    p.add_argument(
+        "--plot-dir",
+        type=Path,
+        help="a picture (PNG) here of each image that failed to register or has the fewest 3-D points",
+    )
     _add_client_flags(p)
     _add_option_flags(p, ExtractOptions)
     _add_option_flags(p, MatchOptions, skip=("geometry", "ransac_threshold"))
@@ -145,6 +177,19 @@ def build_parser() -> argparse.ArgumentParser:
     _add_client_flags(p)
     _add_option_flags(p, MatchOptions, skip=("geometry", "ransac_threshold"))
 
+    p = command("plot", help="a picture of an image's keypoints, or of the matches of two images")
+    p.add_argument("images", type=Path, nargs="+", metavar="IMAGE", help="one image (keypoints) or two (matches)")
+    p.add_argument("--out", type=Path, required=True, help="the picture: .png, .svg, .pdf or .jpg")
+    p.add_argument("--features", type=Path, help="draw from this features.h5 (IMAGE: its names), not the service")
+    p.add_argument("--matches", type=Path, help="with --features and two names: the matches.h5 to draw")
+    p.add_argument("--image-dir", type=Path, help="with --features: the folder the names are relative to (default .)")
+    p.add_argument("--max-lines", type=int, help="draw at most this many matches (a random subset)")
+    p.add_argument("--width", type=int, help="of the picture in pixels (default 1200)")
+    p.add_argument("--colors", type=int, help="a PNG with a palette of this many colours (2-256): smaller files")
+    _add_client_flags(p)
+    _add_option_flags(p, ExtractOptions)
+    _add_option_flags(p, MatchOptions)
+
     p = command("info", help="GET /info and /readyz of each server")
     _add_client_flags(p)
     return parser
@@ -152,17 +197,34 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _cmd_extract(args) -> int:
     options = _from_args(ExtractOptions, args)
-    with _client(args) as client:
-        report = client.extract_many(
-            args.images, args.out, options, concurrency=args.concurrency, progress=args.progress,
-            overwrite=args.overwrite, on_result=_log_written if args.verbose else None,
-        )  # fmt: skip
+    if args.engine == "ray":
+        report = _extract_on_ray(args, options)
+    else:
+        with _client(args) as client:
+            report = client.extract_many(
+                args.images, args.out, options, concurrency=args.concurrency, progress=args.progress,
+                overwrite=args.overwrite, on_result=_log_written if args.verbose else None,
+            )  # fmt: skip
     print(
         f"{args.out}: {len(report.written)} written, {len(report.skipped)} already there, {len(report.failed)} failed"
     )
     for name, reason in report.failed.items():
         print(f"failed {name}: {reason}", file=sys.stderr)
     return EXIT_PARTIAL if report.failed else EXIT_OK
+
+
+def _extract_on_ray(args, options):
+    from .ray_extract import InProcess, Service, extract_with_ray
+
+    if args.url:
+        mode = Service(args.url, api_key=args.api_key, timeout=args.timeout, retry=_retry(args),
+                       requests=args.concurrency, cpus=args.ray_cpus)  # fmt: skip
+    else:
+        mode = InProcess(weights=args.weights, precision=args.precision, gpus=args.ray_gpus, cpus=args.ray_cpus)
+    return extract_with_ray(
+        args.images, args.out, options, mode=mode, actors=args.ray_actors, shard_size=args.ray_shard_size,
+        address=args.ray_address, progress=args.progress, overwrite=args.overwrite, keep_shards=args.ray_keep_shards,
+    )  # fmt: skip
 
 
 def _log_written(name: str, _features) -> None:
@@ -225,6 +287,12 @@ def _cmd_sfm(args) -> int:
         )  # fmt: skip
     stats = result.stats()
     print(json.dumps({"model": str(result.model), **stats, "timings_s": result.timings, "failed": result.failed}))
+    if args.plot_dir:
+        from .viz import plot_sfm_images
+
+        pictures = plot_sfm_images(result.reconstruction, args.images, args.plot_dir, result.images,
+                                   features=result.features)  # fmt: skip
+        print(f"{args.plot_dir}: {len(pictures)} pictures", file=sys.stderr)
     if result.reconstruction is None:
         print("no model could be reconstructed", file=sys.stderr)
         return EXIT_SERVICE if not result.images else EXIT_PARTIAL
@@ -266,6 +334,50 @@ def _cmd_localize(args) -> int:
     return EXIT_PARTIAL if failed else EXIT_OK
 
 
+def _cmd_plot(args) -> int:
+    from . import viz
+
+    if len(args.images) > 2:
+        raise ValueError(f"plot takes one image (keypoints) or two (matches), got {len(args.images)}")
+    if args.matches and (not args.features or len(args.images) != 2):
+        raise ValueError("--matches needs --features and two image names")
+    if args.image_dir and not args.features:
+        raise ValueError("--image-dir goes with --features (without it, IMAGE is a file)")
+    viz.check_output(args.out, args.colors)  # before any request: a bad suffix or no matplotlib fails at once
+    names, sources, drawn = (_plot_inputs_from_files if args.features else _plot_inputs_from_service)(args)
+    common = {"names": names, "width": args.width}
+    if isinstance(drawn, list):
+        fig = viz.plot_keypoints(sources, drawn, **common)
+    else:
+        fig = viz.plot_matches(*sources, drawn, max_lines=args.max_lines, **common)
+    viz.save(fig, args.out, colors=args.colors)
+    print(f"{args.out}: {fig.get_suptitle()}")
+    return EXIT_OK
+
+
+def _plot_inputs_from_files(args):
+    """Names, image paths and what to draw (a list of features, or a match result) from hloc files."""
+    from . import viz
+
+    names = [p.as_posix() for p in args.images]
+    sources = [(args.image_dir or Path()) / n for n in names]
+    try:
+        if args.matches:
+            return names, sources, viz.read_match_result(args.features, args.matches, *names)
+        return names, sources, [viz.read_features(args.features, n) for n in names]
+    except KeyError as err:
+        raise ValueError(err.args[0]) from None
+
+
+def _plot_inputs_from_service(args):
+    """Names, image paths and what to draw: each image's features, and for two images their matches."""
+    sources = list(args.images)
+    with _client(args) as client:
+        features = [client.extract(s, _from_args(ExtractOptions, args)) for s in sources]
+        drawn = client.match(*features, _from_args(MatchOptions, args)) if len(sources) == 2 else features
+    return [p.name for p in sources], sources, drawn
+
+
 def _cmd_info(args) -> int:
     with _client(args) as client:
         states = client.health()
@@ -282,6 +394,7 @@ COMMANDS = {
     "match": _cmd_match,
     "sfm": _cmd_sfm,
     "localize": _cmd_localize,
+    "plot": _cmd_plot,
     "info": _cmd_info,
 }
 
