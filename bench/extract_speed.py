@@ -46,8 +46,10 @@ def load_image(data: Path = DATA) -> np.ndarray:
 
 
 def rate(fn: Callable[[], object], seconds: float, sync: Callable[[], None] = lambda: None) -> float:
-    for _ in range(3):
+    n, start = 0, time.perf_counter()
+    while n < 3 or time.perf_counter() - start < min(1.0, seconds / 3):  # warm: first-call costs and clocks
         fn()
+        n += 1
     sync()
     n, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds or n < 5:

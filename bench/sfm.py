@@ -178,6 +178,7 @@ def main(argv=None) -> int:
     parser.add_argument("--ratio", type=float, default=sfm.SFM_RATIO, help="ratio test of the GLFeat matcher")
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="COLMAP threads")
     parser.add_argument("--server-threads", type=int, help="torch threads of the local server (default: its own)")
+    parser.add_argument("--matcher", choices=("service", "local"), help="GLFeat's matcher (default: run_sfm's)")
     parser.add_argument("--work", type=Path, help="keep the outputs here (default: a temporary folder)")
     parser.add_argument("--json", type=Path, help="write the results here")
     parser.add_argument("--no-localize", dest="localize", action="store_false")
@@ -213,9 +214,10 @@ def main(argv=None) -> int:
             images = scene / "images"
             out = work / scene.name
             shutil.rmtree(out, ignore_errors=True)
+            matcher = {"matcher": args.matcher} if args.matcher else {}
             g = sfm.run_sfm(
                 client, images, out / "glfeat", options=options, match_options=match_options, camera_mode="single",
-                num_threads=args.threads, progress=False,
+                num_threads=args.threads, progress=False, **matcher,
             )  # fmt: skip
             (out / "sift").mkdir(parents=True)
             sift_rec, sift_wall = sift_pipeline(images, out / "sift", args.threads)

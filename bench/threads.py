@@ -4,8 +4,10 @@
 
 For each setting a fresh process measures images/s on the 640x480 bench image of
 
-* ``glfeat``: ``GLFeat.extract(image)`` at its defaults (precision ``auto``, ``cpu_threads=1``),
+* ``glfeat``: ``GLFeat.extract(image)`` at its defaults (precision ``auto``, ``cpu_threads="auto"``: the faster
+  of all the process's threads and one, measured as it runs),
 * ``glfeat-intra-op``: the same with ``cpu_threads=None``, every torch thread of the process on each image,
+* ``glfeat-one-thread``: the same with ``cpu_threads=1``,
 * ``sift``: OpenCV SIFT (5000 features),
 
 with the process set to 2 and to 1 threads (``torch.set_num_threads``, ``cv2.setNumThreads``), optionally under
@@ -41,6 +43,8 @@ if method.startswith("glfeat"):
     model = glfeat.GLFeat.from_pretrained(device="cpu")
     if method == "glfeat-intra-op":
         model.cpu_threads = None  # every thread of the process on each image
+    elif method == "glfeat-one-thread":
+        model.cpu_threads = 1
     fn = lambda: model.extract(image, k)
 else:  # the same heap settings as the model's process (from_pretrained keeps freed memory on the CPU)
     glfeat.allocator.retain_freed_memory()
@@ -95,15 +99,15 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     rows = []
     print(f"640x480, up to {args.max_keypoints} keypoints, {os.cpu_count()} CPUs; competitor: one busy process")
-    print(f"{'method':<17}{'threads':>8}{'OMP_WAIT_POLICY':>17}{'quiet':>9}{'busy':>9}{'busy/quiet':>12}")
+    print(f"{'method':<19}{'threads':>8}{'OMP_WAIT_POLICY':>17}{'quiet':>9}{'busy':>9}{'busy/quiet':>12}")
     for threads in (2, 1):
         for policy in args.policies:
             env_policy = None if policy == "default" else policy
-            for method in ("glfeat", "glfeat-intra-op", "sift"):
+            for method in ("glfeat", "glfeat-intra-op", "glfeat-one-thread", "sift"):
                 quiet = measure(method, threads, env_policy, False, args)
                 busy = measure(method, threads, env_policy, True, args)
                 rows.append({"method": method, "threads": threads, "policy": policy, "quiet": quiet, "busy": busy})
-                print(f"{method:<17}{threads:>8}{policy:>17}{quiet:>9.2f}{busy:>9.2f}{busy / quiet:>12.2f}")
+                print(f"{method:<19}{threads:>8}{policy:>17}{quiet:>9.2f}{busy:>9.2f}{busy / quiet:>12.2f}")
     print()
     for r in rows:
         if r["method"].startswith("glfeat"):

@@ -20,6 +20,7 @@ from .allocator import retain_unless_disabled
 from .config import ExtractConfig, GLFeatConfig
 from .features import Features
 from .network import DenseMaps, GLFeatNet
+from .threads import ThreadChooser
 
 #: Names accepted by ``GLFeat.from_pretrained(weights=...)``, each a file shipped in ``glfeat/weights/``.
 SHIPPED_WEIGHTS = {"default": "glfeat.pth"}
@@ -104,16 +105,17 @@ class GLFeat(GLFeatNet):
     return keypoints and descriptors by the fast path.
     """
 
-    #: torch intra-op threads of each CPU extraction call (``None``: the process's ``torch.get_num_threads()``).
-    #: One by default: the network's small convolutions gain little from a second thread (about 1.1x on two cores)
-    #: and OpenMP's threads stall when another process holds a core (0.2x); batches use one worker per core
-    #: instead (``extract_batch(workers=...)``). Measured in ``docs/benchmarks.md#threads``.
-    cpu_threads: int | None = 1
+    #: torch threads of each CPU extraction call: ``"auto"`` (default) times the calls and runs each with the process's
+    #: ``torch.get_num_threads()`` or with one, whichever is faster at the moment (:mod:`glfeat.threads`: a second
+    #: thread helps on an idle machine, and stalls when another process holds a core), and concurrent workers with
+    #: one each; an int fixes the count; ``None`` leaves torch's setting alone.
+    cpu_threads: int | str | None = "auto"
 
     def __init__(self, config: GLFeatConfig | None = None) -> None:
         super().__init__(config)
         self.eval()
         self.weights_name = "random"
+        self.thread_chooser = ThreadChooser()
 
     # ------------------------------------------------------------------ loading
     @classmethod
@@ -225,11 +227,11 @@ class GLFeat(GLFeatNet):
 
         Images whose network input (after resize and padding to a multiple of 32) has the same size run through the
         network together, at most ``batch_size`` at a time. ``workers`` > 1 runs that many groups at once in threads
-        (see :meth:`extract_prepared`); by default one per :attr:`cpu_threads` of the process's torch threads on
-        the CPU (one per core), one on CUDA.
+        (see :meth:`extract_prepared`); by default one per core on the CPU (the process's torch threads, divided by
+        an int :attr:`cpu_threads`), one on CUDA.
         """
         if workers is None:
-            per_worker = self.cpu_threads or torch.get_num_threads()
+            per_worker = self.cpu_threads if isinstance(self.cpu_threads, int) else 1
             workers = max(1, torch.get_num_threads() // per_worker) if self.device.type == "cpu" else 1
         cfg = _merge_config(config, max_keypoints, options)
         if isinstance(images, torch.Tensor) and images.ndim == 4:
@@ -298,8 +300,10 @@ class GLFeat(GLFeatNet):
             idx_groups = split
         dest = None if output_device is None else torch.device(output_device)
 
+        parallel = workers > 1 and len(idx_groups) > 1
+
         def run(idx: list[int]) -> list[Features]:
-            with self._cpu_thread_scope():
+            with self._cpu_thread_scope(sum(items[i].pixels for i in idx), parallel):
                 return self._run_group([items[i] for i in idx], dest)
 
         outs = self._map(run, idx_groups, workers)
@@ -313,11 +317,19 @@ class GLFeat(GLFeatNet):
         return [merge_scales(fs, originals[i].config.keypoint_limit) for i, fs in sorted(per_item.items())]
 
     @contextlib.contextmanager
-    def _cpu_thread_scope(self):
-        """The calling thread runs with :attr:`cpu_threads` torch threads on the CPU, and with its own afterwards."""
-        n = self.cpu_threads
+    def _cpu_thread_scope(self, pixels: int, parallel: bool):
+        """The calling thread runs one extraction call with :attr:`cpu_threads` torch threads on the CPU (one each
+        for concurrent workers under ``auto``), and with its own afterwards."""
+        if self.device.type != "cpu" or self.cpu_threads is None:
+            yield
+            return
+        if self.cpu_threads == "auto" and not parallel:
+            with self.thread_chooser.scope(pixels):
+                yield
+            return
+        n = 1 if self.cpu_threads == "auto" else int(self.cpu_threads)
         before = torch.get_num_threads()
-        if n is None or n == before or self.device.type != "cpu":
+        if n == before:
             yield
             return
         torch.set_num_threads(n)
