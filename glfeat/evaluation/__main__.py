@@ -9,7 +9,8 @@ methods read ``alike-n/alike-n.pth`` of ``--shared-weights`` (default ``$GLFEAT_
 
 All methods run in one invocation on the same pairs. The table goes to stdout, ``--json`` gets everything (per pair,
 per sequence / scene, per prefix, overall; infinite errors as ``null``). ``hpatches --plot [PATH]`` draws the MMA
-curves of every method (:func:`glfeat.evaluation.plots.plot_mma`, needs matplotlib) to PATH, or without PATH next
+curves of every method (:func:`glfeat.evaluation.plots.plot_mma`, needs matplotlib) to PATH, and MMA against
+extraction speed to PATH's ``-speed`` sibling (``hpatches-speed.png``), or without PATH next
 to the JSON file (``hpatches.json`` -> ``hpatches.png``).
 """
 
@@ -94,8 +95,8 @@ def _parser() -> argparse.ArgumentParser:
         nargs="?",
         const="",
         metavar="PATH",
-        help="draw MMA against the threshold for every method to PATH (.png, .svg, .pdf; needs matplotlib); "
-        "without PATH, next to --json as .png",
+        help="draw MMA against the threshold for every method to PATH (.png, .svg, .pdf; needs matplotlib), and "
+        "MMA against extraction speed to PATH-speed; without PATH, next to --json as .png",
     )
     common(hp)
 
@@ -180,9 +181,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     _report(args, results, table, elapsed)
     if plot is not None:
-        from .plots import plot_mma
+        from .plots import plot_mma, plot_speed_accuracy, speed_accuracy_path
 
         print(f"wrote {plot_mma(_json_safe(results), plot)}")
+        print(f"wrote {plot_speed_accuracy(_json_safe(results), speed_accuracy_path(plot))}")
     return 0
 
 

@@ -1,5 +1,6 @@
 """Figures of the benchmarks: MMA against the pixel threshold for every method of an HPatches run
-(:func:`plot_mma`), and images/s for every method of an extraction-speed run (:func:`plot_speed`).
+(:func:`plot_mma`), MMA@t against extraction speed for the same run (:func:`plot_speed_accuracy`), and images/s for
+every method of an extraction-speed run (:func:`plot_speed`).
 
 matplotlib is imported on first use (``pip install matplotlib``; it is no dependency of the library). The figures
 are drawn on the Agg canvas without pyplot, so nothing global changes; the suffix of the output picks the format.
@@ -101,6 +102,42 @@ def plot_mma(results: Mapping, out: str | os.PathLike) -> Path:
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("MMA (%)")
     axes[0].legend(fontsize=8, loc="lower right")
+    return _save(fig, out)
+
+
+def speed_accuracy_path(out: str | os.PathLike) -> Path:
+    """Where :func:`plot_speed_accuracy` goes beside the MMA figure ``out``: ``x.png`` -> ``x-speed.png``."""
+    out = Path(out)
+    return out.with_name(f"{out.stem}-speed{out.suffix}")
+
+
+def plot_speed_accuracy(results: Mapping, out: str | os.PathLike) -> Path:
+    """MMA at the run's threshold against extraction speed (images/s, from each method's measured seconds per
+    image in that run), one labelled point per method: overall, all pairs.
+
+    Args:
+        results: what :func:`glfeat.evaluation.evaluate_hpatches` returns, or its JSON file loaded.
+        out: the figure file (``.png``, ``.svg`` or ``.pdf``).
+
+    Returns:
+        ``out``.
+    """
+    settings, methods = results["settings"], results["methods"]
+    headline = settings.get("threshold")
+    fig = _figure(5.6, 4.0)
+    ax = fig.subplots()
+    for name, method in methods.items():
+        seconds, mma = method.get("extract_seconds_per_image"), method["overall"].get("MMA@t")
+        if not seconds or mma is None:
+            continue
+        ax.scatter([1.0 / seconds], [100.0 * mma], s=36, zorder=3)
+        ax.annotate(name, (1.0 / seconds, 100.0 * mma), textcoords="offset points", xytext=(5, 4), fontsize=9)
+    ax.set_xlabel("extraction speed (images/s, this run)")
+    ax.set_ylabel(f"MMA@{headline:g} (%)" if headline is not None else "MMA (%)")
+    ax.set_xlim(left=0)
+    ax.grid(alpha=0.3)
+    pairs = next(iter(methods.values()))["overall"].get("pairs") if methods else None
+    ax.set_title(f"HPatches, {pairs} pairs: accuracy against speed" if pairs else "accuracy against speed", fontsize=10)
     return _save(fig, out)
 
 

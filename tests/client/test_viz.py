@@ -294,6 +294,12 @@ def test_hpatches_command_draws_the_mma_curves(data, tmp_path):
 
     fig_path = plot_mma(json.loads(path.read_text()), tmp_path / "again.svg")  # from the JSON file as well
     assert fig_path.read_text().lstrip().startswith("<?xml")
+    speed = picture(tmp_path / "hp-speed.png")  # MMA@3 against the run's own extraction speed
+    assert speed.shape[1] > 300 and speed.std() > 10
+    from glfeat.evaluation.plots import plot_speed_accuracy
+
+    svg = plot_speed_accuracy(json.loads(path.read_text()), tmp_path / "speed.svg").read_text()
+    assert "sift" in svg and "orb" in svg and "MMA@3" in svg  # a labelled point per method, the axis
 
 
 def test_speed_chart_of_every_method(tmp_path):
