@@ -20,7 +20,7 @@ from .allocator import retain_unless_disabled
 from .config import ExtractConfig, GLFeatConfig
 from .features import Features
 from .network import DenseMaps, GLFeatNet
-from .threads import ThreadChooser
+from .threads import ThreadChooser, torch_threads
 
 #: Names accepted by ``GLFeat.from_pretrained(weights=...)``, each a file shipped in ``glfeat/weights/``.
 SHIPPED_WEIGHTS = {"default": "glfeat.pth"}
@@ -327,16 +327,8 @@ class GLFeat(GLFeatNet):
             with self.thread_chooser.scope(pixels):
                 yield
             return
-        n = 1 if self.cpu_threads == "auto" else int(self.cpu_threads)
-        before = torch.get_num_threads()
-        if n == before:
+        with torch_threads(1 if self.cpu_threads == "auto" else int(self.cpu_threads)):
             yield
-            return
-        torch.set_num_threads(n)
-        try:
-            yield
-        finally:
-            torch.set_num_threads(before)
 
     def _map(self, fn, jobs: list, workers: int) -> list:
         if workers <= 1 or len(jobs) <= 1:
@@ -389,16 +381,16 @@ class GLFeat(GLFeatNet):
             sub = idx if len(idx) < len(items) else slice(None)
             sizes = [(items[b].height, items[b].width) for b in idx]
             image, kp, scores = inf.detect_batch(logits[sub], sizes, items[idx[0]].config, probs[sub])
-            counts = torch.bincount(image, minlength=len(idx))
+            counts = torch.bincount(image, minlength=len(idx)).tolist()
             batch_index = image if len(idx) == len(items) else torch.tensor(idx, device=image.device)[image]
-            desc = inf.describe_batch(self, levels, batch_index, kp, counts.tolist())
+            desc = inf.describe_batch(self, levels, batch_index, kp, counts)
             scaled = torch.tensor([items[b].scale != (1.0, 1.0) for b in idx], device=kp.device)
             scale = torch.tensor([items[b].scale for b in idx], device=kp.device, dtype=kp.dtype)
             kp = torch.where(scaled[image, None], (kp + 0.5) * scale[image] - 0.5, kp)
             rows = torch.cat([kp, scores[:, None], desc], dim=1)
             if output_device is not None:
                 rows = rows.to(output_device)
-            for b, part in zip(idx, torch.split(rows, counts.tolist()), strict=True):
+            for b, part in zip(idx, torch.split(rows, counts), strict=True):
                 out[b] = Features(part[:, :2], part[:, 2], part[:, 3:], items[b].image_size)
         return out  # type: ignore[return-value]
 

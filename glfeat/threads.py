@@ -92,13 +92,21 @@ class ThreadChooser:
         """Run the block with the chosen thread count in the calling thread (its own afterwards), and time it."""
         most = torch.get_num_threads()
         n = self.choose(most)
-        if n != most:
-            torch.set_num_threads(n)
         start = time.perf_counter()
-        try:
+        with torch_threads(n):
             yield n
-        finally:
-            seconds = time.perf_counter() - start
-            if n != most:
-                torch.set_num_threads(most)
-        self.record(n, seconds, pixels, most)
+        self.record(n, time.perf_counter() - start, pixels, most)
+
+
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run the block with ``n`` torch threads in the calling thread, and with its own count afterwards."""
+    before = torch.get_num_threads()
+    if n == before:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

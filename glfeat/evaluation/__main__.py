@@ -183,8 +183,9 @@ def main(argv: list[str] | None = None) -> int:
     if plot is not None:
         from .plots import plot_mma, plot_speed_accuracy, speed_accuracy_path
 
-        print(f"wrote {plot_mma(_json_safe(results), plot)}")
-        print(f"wrote {plot_speed_accuracy(_json_safe(results), speed_accuracy_path(plot))}")
+        plain = _json_safe(results)
+        print(f"wrote {plot_mma(plain, plot)}")
+        print(f"wrote {plot_speed_accuracy(plain, speed_accuracy_path(plot))}")
     return 0
 
 
