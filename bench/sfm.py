@@ -32,9 +32,6 @@ import importlib.resources
 import json
 import os
 import shutil
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -46,6 +43,7 @@ import pycolmap
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from local_service import local_service  # noqa: E402
 from shared_paths import add_path_flags  # noqa: E402
 
 from glfeat.data import alike_n_checkpoint  # noqa: E402
@@ -67,38 +65,11 @@ def default_weights(shared_weights: Path) -> str:
     raise SystemExit("no weights: the default ones are not shipped and no ALIKE-N checkpoint; pass --weights or --url")
 
 
-@contextlib.contextmanager
-def local_server(weights: str, threads: int | None, log: Path):
-    """``python -m glfeat_service`` on a free loopback port, until the block ends; its own thread defaults unless
-    ``threads`` is given."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "GLFEAT_WEIGHTS": weights}
-    if threads:
-        env["GLFEAT_TORCH_THREADS"] = str(threads)
-    with open(log, "wb") as out:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "glfeat_service", "--host", "127.0.0.1", "--port", str(port),
-             "--log-level", "warning"],
-            cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
-        )  # fmt: skip
-        url = f"http://127.0.0.1:{port}"
-        try:
-            with GLFeatClient(url) as c:
-                end = time.monotonic() + 300
-                while c.health()[url] != "ready":
-                    if proc.poll() is not None or time.monotonic() > end:
-                        raise SystemExit(f"the server did not start: {log.read_text()[-2000:]}")
-                    time.sleep(0.2)
-            yield url
-        finally:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(60)
+def local_server(weights: str, threads: int | None):
+    """``python -m glfeat_service`` on a free loopback port (:func:`local_service.local_service`), until the block
+    ends; its own thread defaults unless ``threads`` is given."""
+    env = {"GLFEAT_WEIGHTS": weights, **({"GLFEAT_TORCH_THREADS": str(threads)} if threads else {})}
+    return local_service("--log-level", "warning", env=env)
 
 
 # ------------------------------------------------------------------------------------------------------ metrics
@@ -197,7 +168,7 @@ def main(argv=None) -> int:
         urls = args.url
         if not urls:
             weights = args.weights or default_weights(args.shared_weights)
-            urls = [stack.enter_context(local_server(weights, args.server_threads, work / "server.log"))]
+            urls = [stack.enter_context(local_server(weights, args.server_threads)).url]
         client = stack.enter_context(GLFeatClient(urls, timeout=300))
         info = client.info()
         header = {
