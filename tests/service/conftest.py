@@ -5,11 +5,17 @@ deterministically, without any wall-clock threshold)."""
 from __future__ import annotations
 
 import contextlib
+import os
+import socket
+import subprocess
+import sys
 import threading
 import time
 import warnings
+from pathlib import Path
 
 import cv2
+import httpx
 import numpy as np
 import pytest
 import torch
@@ -23,6 +29,44 @@ with warnings.catch_warnings():
 
 #: Every bounded wait in these tests gives up after this long (a hang fails instead of blocking CI).
 WAIT_S = 60.0
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ServiceProcess:
+    """``python -m glfeat_service --host HOST --port PORT *flags`` on a free loopback port, its stdout and stderr in
+    ``folder/server-PORT.log`` (read with :meth:`output`); ``env`` on top of the environment."""
+
+    def __init__(self, folder: Path, *flags: str, host: str = "127.0.0.1", env: dict | None = None) -> None:
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.log = folder / f"server-{self.port}.log"
+        cmd = [sys.executable, "-m", "glfeat_service", "--host", host, "--port", str(self.port), *flags]
+        environment = {**os.environ, "PYTHONPATH": str(ROOT), **(env or {})}
+        with self.log.open("wb") as out:
+            self.proc = subprocess.Popen(cmd, cwd=ROOT, env=environment, stdout=out, stderr=subprocess.STDOUT)
+
+    def output(self) -> str:
+        return self.log.read_text(errors="replace")
+
+    def wait_ready(self) -> None:
+        """Until ``/readyz`` answers 200; fails when the process exits or after ``2 * WAIT_S``."""
+        end = time.monotonic() + 2 * WAIT_S
+        while time.monotonic() < end:
+            if self.proc.poll() is not None:
+                raise AssertionError(f"server exited with {self.proc.returncode}: {self.output()[-2000:]}")
+            try:
+                if httpx.get(self.url + "/readyz", timeout=2.0).status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            time.sleep(0.05)
+        raise AssertionError("server not ready in time")
 
 
 @pytest.fixture(autouse=True, scope="module")

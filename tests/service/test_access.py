@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import re
 import signal
 import socket
@@ -19,9 +18,8 @@ from glfeat_contract import wire
 from glfeat_service import Settings
 from glfeat_service import keys as keyfile
 
-from .conftest import WAIT_S, encode, make_image, sample, serve
+from .conftest import WAIT_S, ServiceProcess, encode, make_image, sample, serve
 
-ROOT = Path(__file__).resolve().parents[2]
 #: Every token a test sent (valid or not): none may appear in any log line.
 TOKENS: list[str] = []
 WRONG = "not-a-key-0123456789abcdefghijklmnopqrstuvw"
@@ -29,43 +27,15 @@ RATE = "3 per 4 seconds"
 IMAGE = encode(make_image(64, 48, seed=1))
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Server:
-    """``python -m glfeat_service`` with ``flags``; its stdout and stderr go to ``log`` (read with :meth:`text`)."""
+class Server(ServiceProcess):
+    """The service with the flags of these tests and ``flags``."""
 
     def __init__(self, tmp: Path, *flags: str, host: str = "127.0.0.1", env: dict | None = None) -> None:
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.log = tmp / f"server-{self.port}.log"
-        cmd = [sys.executable, "-m", "glfeat_service", "--host", host, "--port", str(self.port),
-               "--torch-threads", "1", "--max-delay-ms", "2", "--log-level", "info", *flags]  # fmt: skip
-        environment = {**os.environ, "PYTHONPATH": str(ROOT), **(env or {})}
-        with self.log.open("wb") as out:
-            self.proc = subprocess.Popen(cmd, cwd=ROOT, env=environment, stdout=out, stderr=subprocess.STDOUT)
-
-    def text(self) -> str:
-        return self.log.read_text(errors="replace")
+        flags = ("--torch-threads", "1", "--max-delay-ms", "2", "--log-level", "info", *flags)
+        super().__init__(tmp, *flags, host=host, env=env)
 
     def exit_code(self) -> int:
         return self.proc.wait(WAIT_S)
-
-    def wait_ready(self) -> None:
-        end = time.monotonic() + 2 * WAIT_S
-        while time.monotonic() < end:
-            if self.proc.poll() is not None:
-                raise AssertionError(f"server exited with {self.proc.returncode}: {self.text()[-2000:]}")
-            try:
-                if httpx.get(self.url + "/readyz", timeout=2.0).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            time.sleep(0.05)
-        raise AssertionError("server not ready in time")
 
     def stop(self) -> None:
         if self.proc.poll() is None:
@@ -198,9 +168,9 @@ def test_a_key_revoked_by_sighup(server, keys_path):
     (token,) = new_keys(server, keys_path, "sighup")
     lines = keys_path.read_text().splitlines(keepends=True)
     keys_path.write_text("".join(line for line in lines if not line.startswith("sighup ")))
-    reloads = srv.text().count("API keys reloaded")
+    reloads = srv.output().count("API keys reloaded")
     srv.proc.send_signal(signal.SIGHUP)  # no request in between: only the signal can reload
-    wait_for(lambda: srv.text().count("API keys reloaded") > reloads, "reload on SIGHUP")
+    wait_for(lambda: srv.output().count("API keys reloaded") > reloads, "reload on SIGHUP")
     assert_401(client.get("/info", headers=auth(token)), token_sent=True)
     assert_401(post_extract(client, token), token_sent=True)
     assert status_of(client, main) == 200
@@ -218,7 +188,7 @@ def test_a_key_revoked_by_a_file_change(server, keys_path):
     good = keys_path.read_text()
     keys_path.write_text(good + "broken line with three fields\n")
     try:
-        wait_for(lambda: status_of(client, main) == 200 and "API keys not reloaded" in srv.text(), "failed reload")
+        wait_for(lambda: status_of(client, main) == 200 and "API keys not reloaded" in srv.output(), "failed reload")
         assert status_of(client, main) == 200
     finally:
         keys_path.write_text(good)
@@ -303,13 +273,13 @@ def test_key_ids_in_access_log_and_metrics(server):
     assert sample(text, "glfeat_quota_rejections_total", key_id="q2") >= 1
 
     def logged() -> bool:
-        log = srv.text()
+        log = srv.output()
         return re.search(r"glfeat\.service\.access: POST /extract 200 key=main \d", log) is not None and (
             re.search(r"glfeat\.service\.access: POST /extract 401 key=- \d", log) is not None
         )
 
     wait_for(logged, "access lines with the key id")
-    log = srv.text()
+    log = srv.output()
     assert "POST /extract 429 key=q1" in log
     leaked = [t for t in set(TOKENS) if t in log]
     assert not leaked and TOKENS
@@ -359,17 +329,17 @@ def test_start_checks(tmp_path):
     allowed = Server(tmp_path, "--allow-unauthenticated", "--no-warmup", host="0.0.0.0")
     try:
         assert open_off_loopback.exit_code() == 2
-        message = open_off_loopback.text()
+        message = open_off_loopback.output()
         for hint in ("--api-keys-file", "GLFEAT_API_KEYS_FILE", "--allow-unauthenticated", "GLFEAT_ALLOW_UNAUTH"):
             assert hint in message
         assert "GLFEAT_WEIGHTS" not in message and "Traceback" not in message
         assert bad_file.exit_code() == 2
-        assert f"{bad_keys}, line 4" in bad_file.text() and "Traceback" not in bad_file.text()
+        assert f"{bad_keys}, line 4" in bad_file.output() and "Traceback" not in bad_file.output()
         assert bad_rate.exit_code() == 2
-        assert "invalid rate_limit 'lots/fortnight'" in bad_rate.text()
+        assert "invalid rate_limit 'lots/fortnight'" in bad_rate.output()
         allowed.wait_ready()
         assert httpx.get(allowed.url + "/info", timeout=WAIT_S).status_code == 200
-        assert "WITHOUT API keys" in allowed.text()
+        assert "WITHOUT API keys" in allowed.output()
     finally:
         for srv in (open_off_loopback, bad_file, bad_rate, allowed):
             srv.stop()

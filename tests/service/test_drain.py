@@ -19,10 +19,8 @@ import torch
 from glfeat_contract import wire
 from glfeat_service.cli import DeviceError, check_device
 
-from .conftest import WAIT_S, encode, make_image, sample
-from .test_uvicorn import free_port
+from .conftest import ROOT, WAIT_S, ServiceProcess, encode, free_port, make_image, sample
 
-ROOT = Path(__file__).resolve().parents[2]
 GRACE_S = 3.0
 #: One slow request (about 2 s here): several images in one /extract/batch, two per network call, one torch thread,
 #: float32.
@@ -31,33 +29,11 @@ FLAGS = ("--allow-random-weights", "--torch-threads", "1", "--inference-workers"
          "--precision", "float32")  # fmt: skip
 
 
-class Server:
-    """``python -m glfeat_service`` on a free loopback port, its stdout and stderr in a file."""
+class Server(ServiceProcess):
+    """The service with :data:`FLAGS` and ``flags``."""
 
     def __init__(self, tmp_path: Path, *flags: str) -> None:
-        port = free_port()
-        self.url = f"http://127.0.0.1:{port}"
-        self.log = tmp_path / f"server-{port}.log"
-        cmd = [sys.executable, "-m", "glfeat_service", "--host", "127.0.0.1", "--port", str(port), *FLAGS, *flags]
-        env = {**os.environ, "PYTHONPATH": str(ROOT)}
-        with self.log.open("wb") as out:
-            self.proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT)
-
-    def output(self) -> str:
-        return self.log.read_text(errors="replace")
-
-    def wait_ready(self) -> None:
-        end = time.monotonic() + 2 * WAIT_S
-        while time.monotonic() < end:
-            if self.proc.poll() is not None:
-                raise AssertionError(f"server exited with {self.proc.returncode}: {self.output()[-2000:]}")
-            try:
-                if httpx.get(self.url + "/readyz", timeout=2.0).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            time.sleep(0.05)
-        raise AssertionError("server not ready in time")
+        super().__init__(tmp_path, *FLAGS, *flags)
 
     def get(self, path: str) -> httpx.Response:
         """On a new connection (a new client each time)."""

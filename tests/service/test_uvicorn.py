@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import httpx
 import pytest
@@ -17,15 +15,7 @@ import pytest
 import glfeat
 from glfeat_contract import wire
 
-from .conftest import WAIT_S, assert_same_features, encode, make_image, sample
-
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from .conftest import ROOT, WAIT_S, assert_same_features, encode, free_port, make_image, sample
 
 
 def start_server(*flags: str, env: dict | None = None) -> tuple[subprocess.Popen, str]:
