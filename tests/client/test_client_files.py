@@ -7,6 +7,7 @@ import shutil
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -158,10 +159,25 @@ def test_an_image_the_service_rejects_is_reported_and_the_rest_written(client_mo
         client_module.extract_many(folder, tmp_path / "g.h5", progress=False, on_error="raise", **SMALL)
 
 
+@pytest.fixture(scope="module")
+def long_run(client_module, photo_dir, tmp_path_factory) -> tuple[Path, Path, int]:
+    """The photo folder four times over (48 images, so that a run is still going well after its third image on a
+    fast machine) and an uninterrupted run over it: (folder, features file, images)."""
+    folder = tmp_path_factory.mktemp("long")
+    for k in range(4):
+        shutil.copytree(photo_dir, folder / f"copy{k}")
+    path = tmp_path_factory.mktemp("long-ref") / "features.h5"
+    report = client_module.extract_many(folder, path, progress=False, **SMALL)
+    assert report.complete
+    return folder, path, len(report.written)
+
+
 @pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGKILL], ids=["ctrl-c", "sigkill"])
-def test_interrupted_run_resumes_to_the_uninterrupted_result(how, cli, url, photo_dir, reference_h5, tmp_path):
+def test_interrupted_run_resumes_to_the_uninterrupted_result(how, cli, url, long_run, tmp_path):
     """Kill the CLI after it has written a few images: the file stays readable with complete images only, and the
     rerun writes the rest, giving exactly the uninterrupted file."""
+    photo_dir, reference_h5, n = long_run
+    assert n == 48
     out = tmp_path / "features.h5"
     args = ["extract", photo_dir, "--out", out, "--url", url, "--concurrency", "1", "--max-keypoints", "512", "-v",
             "--no-progress"]  # fmt: skip
@@ -189,12 +205,12 @@ def test_interrupted_run_resumes_to_the_uninterrupted_result(how, cli, url, phot
         assert proc.returncode == -signal.SIGKILL
 
     partial = read_all(out)
-    assert set(written) <= set(partial) and len(partial) < 12  # interrupted mid-way, what was reported is there
+    assert set(written) <= set(partial) and len(partial) < n  # interrupted mid-way, what was reported is there
     assert all(set(d) == {"keypoints", "descriptors", "scores", "image_size"} for d in partial.values())
 
     again = cli(*args[:-2], "--no-progress")
     assert again.returncode == 0, again.stderr
-    assert f"{12 - len(partial)} written, {len(partial)} already there" in again.stdout
+    assert f"{n - len(partial)} written, {len(partial)} already there" in again.stdout
     got, want = read_all(out), read_all(reference_h5)
     assert sorted(got) == sorted(want)
     for name in want:
