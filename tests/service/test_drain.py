@@ -4,6 +4,7 @@ finish and the process exits 0 without a traceback. And a device torch cannot us
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
@@ -22,11 +23,12 @@ from glfeat_service.cli import DeviceError, check_device
 from .conftest import ROOT, WAIT_S, ServiceProcess, encode, free_port, make_image, sample
 
 GRACE_S = 3.0
-#: One slow request (about 2 s here): several images in one /extract/batch, two per network call, one torch thread,
-#: float32.
+#: One slow request: several images in one /extract/batch, two per network call, one torch thread, float32.
 SLOW_IMAGES = 8
+#: The most slow requests :func:`start_in_flight` sends (and the size of the tests' thread pools).
+MOST_REQUESTS = 48
 FLAGS = ("--allow-random-weights", "--torch-threads", "1", "--inference-workers", "1", "--max-batch-size", "2",
-         "--precision", "float32")  # fmt: skip
+         "--precision", "float32", "--max-queue", str(MOST_REQUESTS * SLOW_IMAGES))  # fmt: skip
 
 
 class Server(ServiceProcess):
@@ -82,9 +84,23 @@ def slow_body(images: int = SLOW_IMAGES) -> bytes:
     return wire.encode_images([encode(make_image(640, 480, seed=s)) for s in range(images)])
 
 
-def start_in_flight(server: Server, pool: ThreadPoolExecutor, count: int, images: int = SLOW_IMAGES) -> list[Future]:
-    """``count`` slow /extract/batch requests, each on its own connection, running once this returns."""
-    body = slow_body(images)
+def seconds_per_request(server: Server, body: bytes) -> float:
+    """The fastest of two timed slow requests, alone on the server (the first also warms it up)."""
+    times = []
+    for _ in range(2):
+        began = time.monotonic()
+        r = httpx.post(server.url + "/extract/batch", content=body, headers={"content-type": wire.MSGPACK},
+                       timeout=WAIT_S)  # fmt: skip
+        assert r.status_code == 200, r.text
+        times.append(time.monotonic() - began)
+    return min(times)
+
+
+def start_in_flight(server: Server, pool: ThreadPoolExecutor, seconds: float) -> list[Future]:
+    """Enough slow /extract/batch requests, each on its own connection, for at least ``seconds`` of work (timed on
+    this machine first, so a faster machine gets more of them); all admitted once this returns."""
+    body = slow_body()
+    count = min(MOST_REQUESTS - 2, max(2, math.ceil(seconds / seconds_per_request(server, body))))
     headers = {"content-type": wire.MSGPACK}
     pending = [
         pool.submit(httpx.post, server.url + "/extract/batch", content=body, headers=headers, timeout=WAIT_S)
@@ -92,7 +108,7 @@ def start_in_flight(server: Server, pool: ThreadPoolExecutor, count: int, images
     ]
     end = time.monotonic() + WAIT_S
     while time.monotonic() < end:
-        if sample(server.get("/metrics").text, "glfeat_images_in_flight") >= count:
+        if sample(server.get("/metrics").text, "glfeat_images_in_flight") >= count * SLOW_IMAGES:
             return pending
         done = [p.result() for p in pending if p.done()]
         assert not done, f"a slow request finished before the signal: {[(r.status_code, r.text[:200]) for r in done]}"
@@ -117,8 +133,8 @@ def assert_clean_exit(server: Server) -> None:
 def test_stop_signal_turns_readyz_503_then_drains(start, sig):
     server = start("--shutdown-grace-s", str(GRACE_S))
     one = encode(make_image(160, 120, seed=1))
-    with ThreadPoolExecutor(4) as pool:
-        pending = start_in_flight(server, pool, 3)  # about 6 s of work: longer than the grace period
+    with ThreadPoolExecutor(MOST_REQUESTS) as pool:
+        pending = start_in_flight(server, pool, 2 * GRACE_S)
         server.proc.send_signal(sig)
         signalled = time.monotonic()
 
@@ -143,26 +159,26 @@ def test_stop_signal_turns_readyz_503_then_drains(start, sig):
 
 def test_a_second_signal_ends_the_grace_period(start):
     server = start("--shutdown-grace-s", "60")
-    with ThreadPoolExecutor(2) as pool:
-        pending = start_in_flight(server, pool, 1)
+    with ThreadPoolExecutor(MOST_REQUESTS) as pool:
+        pending = start_in_flight(server, pool, 4.0)
         server.proc.send_signal(signal.SIGTERM)
         assert server.get("/readyz").status_code == 503
         signalled = time.monotonic()
         server.proc.send_signal(signal.SIGTERM)
         server.wait_refused(within_s=WAIT_S / 2)  # not the 60 s of the grace period
         assert time.monotonic() - signalled < WAIT_S / 2
-        assert not pending[0].done(), "in flight when the port closed"
+        assert not all(p.done() for p in pending), "in flight when the port closed"
         assert_all_served(pending)
     assert_clean_exit(server)
 
 
 def test_no_grace_period_closes_the_port_at_once(start):
     server = start("--shutdown-grace-s", "0")
-    with ThreadPoolExecutor(2) as pool:
-        pending = start_in_flight(server, pool, 1)
+    with ThreadPoolExecutor(MOST_REQUESTS) as pool:
+        pending = start_in_flight(server, pool, 4.0)
         server.proc.send_signal(signal.SIGTERM)
         server.wait_refused(within_s=2.0)
-        assert not pending[0].done(), "in flight when the port closed"
+        assert not all(p.done() for p in pending), "in flight when the port closed"
         assert_all_served(pending)
     assert_clean_exit(server)
 
