@@ -25,14 +25,14 @@ from .runtime import Runtime
 MULTIPART = "multipart/form-data"
 
 
-def get_runtime(request: Request) -> Runtime:
+async def get_runtime(request: Request) -> Runtime:
     return request.app.state.runtime
 
 
 RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
 
 
-def ready_runtime(runtime: RuntimeDep) -> Runtime:
+async def ready_runtime(runtime: RuntimeDep) -> Runtime:
     """The runtime, or 503 (``Retry-After``) while the model is loading or warming up, or shutting down."""
     if not runtime.ready:
         raise ServiceError(503, f"not ready: {runtime.state}", {"Retry-After": "1"})
@@ -42,7 +42,7 @@ def ready_runtime(runtime: RuntimeDep) -> Runtime:
 ReadyRuntime = Annotated[Runtime, Depends(ready_runtime)]
 
 
-def response_format(accept: Annotated[str | None, Header()] = None) -> str:
+async def response_format(accept: Annotated[str | None, Header()] = None) -> str:
     """msgpack unless the ``Accept`` header prefers ``application/json``."""
     return wire.choose_format(accept)
 
@@ -50,7 +50,7 @@ def response_format(accept: Annotated[str | None, Header()] = None) -> str:
 ResponseFormat = Annotated[str, Depends(response_format)]
 
 
-def deadline(runtime: RuntimeDep) -> float:
+async def deadline(runtime: RuntimeDep) -> float:
     """This request's deadline on the ``time.monotonic()`` clock."""
     return time.monotonic() + runtime.settings.request_timeout_s
 
@@ -62,7 +62,7 @@ def only_query(*names: str):
     """A dependency that answers 422 for any query parameter not in ``names`` (a typo must not pass silently)."""
     allowed = frozenset(names)
 
-    def check(request: Request) -> None:
+    async def check(request: Request) -> None:
         unknown = sorted(set(request.query_params) - allowed)
         if unknown:
             raise bad_parameter(unknown[0], f"unknown query parameter(s) {unknown}; valid: {sorted(allowed)}")
@@ -93,7 +93,7 @@ def _options_dependency(cls, exclude: tuple[str, ...] = ()):
     ``cls`` instance."""
     fields = {name: (kind, spec) for name, (kind, spec) in specs(cls).items() if spec.query and name not in exclude}
 
-    def parse(**values: Any):
+    async def parse(**values: Any):
         try:
             return cls(**{k: v for k, v in values.items() if v is not None})
         except OptionError as err:
