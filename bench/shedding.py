@@ -5,6 +5,11 @@ concurrent uploads of one ``--size`` JPEG for ``--duration`` seconds (each clien
 the last one is answered), and prints the count of each status, p50/p99 latency of the 503s and of the 200s, and the
 ``Retry-After`` values of the 503s.
 
+The load's own latencies include the time its responses wait in the load generator's event loop behind the other
+clients' (48 closed-loop clients in one Python process, on the same cores as the server). A separate probe process
+measures what one more client sees meanwhile: ``--probe-rate`` requests per second, sent on a schedule whatever the
+answers (open loop), each timed from its send to its answer.
+
     .venv/bin/python bench/shedding.py
     .venv/bin/python bench/shedding.py --concurrency 64 --duration 10 --max-queue 8 --size 640x480
 
@@ -16,6 +21,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import collections
+import multiprocessing
 import os
 import re
 import sys
@@ -63,12 +69,38 @@ async def load(url: str, body: bytes, concurrency: int, duration: float) -> list
     return out
 
 
+async def probe_load(url: str, body: bytes, rate: float, duration: float) -> list[tuple[int, float]]:
+    out: list[tuple[int, float]] = []
+    async with httpx.AsyncClient(base_url=url, timeout=60) as client:
+
+        async def one() -> None:
+            t = time.perf_counter()
+            try:
+                r = await client.post("/extract", content=body, headers={"content-type": "image/jpeg"})
+                out.append((r.status_code, time.perf_counter() - t))
+            except httpx.HTTPError:
+                out.append((-1, time.perf_counter() - t))
+
+        tasks = []
+        start = time.monotonic()
+        for i in range(int(rate * duration)):
+            await asyncio.sleep(max(0.0, start + i / rate - time.monotonic()))
+            tasks.append(asyncio.create_task(one()))
+        await asyncio.gather(*tasks)
+    return out
+
+
+def probe(url: str, body: bytes, rate: float, duration: float, results: multiprocessing.Queue) -> None:
+    results.put(asyncio.run(probe_load(url, body, rate, duration)))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--concurrency", type=int, default=48)
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--max-queue", type=int, default=8)
     ap.add_argument("--size", default="640x480")
+    ap.add_argument("--probe-rate", type=float, default=40.0, help="requests per second of the probe (0: none)")
     ap.add_argument("--ready-timeout", type=float, default=120.0)
     args = ap.parse_args()
     width, height = (int(v) for v in args.size.split("x"))
@@ -76,7 +108,14 @@ def main() -> int:
     with local_service(env=env, ready_timeout=args.ready_timeout) as service:
         url = service.url
         body = jpeg(width, height)
+        probe_results: multiprocessing.Queue = multiprocessing.Queue()
+        prober = multiprocessing.Process(target=probe, args=(url, body, args.probe_rate, args.duration, probe_results))
+        if args.probe_rate > 0:
+            prober.start()
         results = asyncio.run(load(url, body, args.concurrency, args.duration))
+        probed = probe_results.get(timeout=120) if args.probe_rate > 0 else []
+        if args.probe_rate > 0:
+            prober.join(30)
         metrics = httpx.get(url + "/metrics", timeout=5).text
     server_shed = [float(m.group(1)) for m in re.finditer(r"POST /extract 503 \S+ ([0-9.]+)ms", service.log())]
     statuses = collections.Counter(s for s, _, _ in results)
@@ -91,6 +130,15 @@ def main() -> int:
     print(f"503 time inside the app (access log) ms: n={len(server_shed)} p50={percentile(server_shed, 50):.1f} "
           f"p99={percentile(server_shed, 99):.1f}")  # fmt: skip
     print(f"200 latency ms: n={len(ok)} p50={percentile(ok, 50):.1f} p99={percentile(ok, 99):.1f}")
+    if probed:
+        probe_shed = [t * 1e3 for s, t in probed if s == 503]
+        probe_ok = [t * 1e3 for s, t in probed if s == 200]
+        probe_statuses = dict(sorted(collections.Counter(s for s, _ in probed).items()))
+        print(
+            f"probe ({args.probe_rate:g}/s, open loop): statuses {probe_statuses}; 503 ms "
+            f"p50={percentile(probe_shed, 50):.1f} p99={percentile(probe_shed, 99):.1f} "
+            f"max={max(probe_shed, default=float('nan')):.1f}; 200 ms p50={percentile(probe_ok, 50):.1f}"
+        )
     print("Retry-After values:", dict(sorted(retry.items(), key=lambda kv: str(kv[0]))))
     for line in metrics.splitlines():
         if line.startswith(("glfeat_drain_images_per_second", "glfeat_inference_seconds_per_pixel",

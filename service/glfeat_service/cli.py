@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import logging
 import signal
 import sys
@@ -90,6 +91,15 @@ def check_device(device: str | None) -> None:
         raise DeviceError(f"{flag}: there {'is' if count == 1 else 'are'} {count} CUDA device(s) ({devices})")
 
 
+def freeze_startup_objects() -> int:
+    """Collect once, then move every object alive (modules, the model, the app) to the collector's permanent
+    generation: a full collection later looks only at objects made while serving, instead of pausing every thread
+    (the GIL) for the ~10^5 objects of the loaded process. Returns how many objects are frozen."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
 class DrainingServer(uvicorn.Server):
     """uvicorn's server with a grace period before its graceful shutdown.
 
@@ -112,6 +122,11 @@ class DrainingServer(uvicorn.Server):
     async def serve(self, sockets=None) -> None:
         self._loop = asyncio.get_running_loop()
         await super().serve(sockets)
+
+    async def startup(self, sockets=None) -> None:
+        await super().startup(sockets)  # the lifespan's start-up (the model loaded), then the listening sockets
+        if self.started:
+            log.info("start-up objects kept out of garbage collection: %d (gc.freeze)", freeze_startup_objects())
 
     def handle_exit(self, sig: int, frame: types.FrameType | None) -> None:
         # a signal handler: set flags only; the logging and the drain callback run on the event loop

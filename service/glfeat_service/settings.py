@@ -70,7 +70,7 @@ class Settings(BaseSettings):
     max_queue: int = Field(64, ge=1, description="most images admitted at once (decoding, queued or running)")
     decode_workers: int = Field(2, ge=1, le=64, description="threads that decode, pre-process and encode")
     worker_nice: int = Field(
-        0,
+        10,
         ge=0,
         le=19,
         description="niceness added to the inference and decode threads (Linux), so that the event loop, which "

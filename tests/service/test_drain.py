@@ -183,6 +183,26 @@ def test_no_grace_period_closes_the_port_at_once(start):
     assert_clean_exit(server)
 
 
+def test_the_started_process_keeps_its_start_up_objects_out_of_garbage_collection(start):
+    server = start("--shutdown-grace-s", "0")
+    (line,) = [line for line in server.output().splitlines() if "kept out of garbage collection" in line]
+    assert int(line.rsplit(": ", 1)[1].split()[0]) > 10_000, line  # the imported modules and the model at least
+    assert server.get("/readyz").status_code == 200
+    server.proc.send_signal(signal.SIGTERM)
+    assert_clean_exit(server)
+
+
+def test_freeze_startup_objects_leaves_only_new_objects_to_the_collector():
+    code = (
+        "import gc; from glfeat_service.cli import freeze_startup_objects; "
+        "n = freeze_startup_objects(); assert n == gc.get_freeze_count() > 1000, n; "
+        "assert len(gc.get_objects()) < n / 10, (len(gc.get_objects()), n); print('ok')"
+    )
+    result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=WAIT_S,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)}, check=False)  # fmt: skip
+    assert result.returncode == 0 and result.stdout.strip() == "ok", result.stderr
+
+
 def _one_line_error(*flags: str) -> str:
     port = str(free_port())
     result = subprocess.run(

@@ -34,9 +34,19 @@ def test_worker_and_inference_threads_are_niced_and_the_event_loop_is_not():
     assert nice_of(threading.get_native_id()) == loop_nice
 
 
-def test_by_default_no_thread_is_niced():
+def test_by_default_the_workers_are_niced_by_10():
     loop_nice = nice_of(threading.get_native_id())
     with serve(Settings(max_delay_ms=1.0)) as client:
+        runtime = client.app.state.runtime
+        assert {nice_of(t.native_id) for t in runtime.pool._threads} | {nice_of(runtime.batcher._thread.native_id)} == {
+            min(loop_nice + 10, 19)
+        }
+    assert nice_of(threading.get_native_id()) == loop_nice
+
+
+def test_worker_nice_0_leaves_every_thread_as_it_was():
+    loop_nice = nice_of(threading.get_native_id())
+    with serve(Settings(max_delay_ms=1.0, worker_nice=0)) as client:
         runtime = client.app.state.runtime
         assert {nice_of(t.native_id) for t in runtime.pool._threads} | {nice_of(runtime.batcher._thread.native_id)} == {
             loop_nice
