@@ -12,6 +12,7 @@ Keypoints follow GLFeat's convention: ``(x, y)`` pixels, pixel centres at intege
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -59,7 +60,8 @@ def _check_ratio(ratio: float | None) -> None:
 
 
 def _mutual(score: torch.Tensor, ratio: float | None, dist_fn) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mutual nearest neighbours of a (N0, N1) score matrix (higher is better) with the two-way ratio test.
+    """Mutual nearest neighbours of a (N0, N1) score matrix (higher is better) with the two-way ratio test;
+    overwrites some entries of ``score`` when ``ratio`` is set.
 
     ``dist_fn`` maps scores to the distances the ratio test compares. Ties go to the lower index, as ``argmax``.
     """
@@ -76,13 +78,18 @@ def _mutual(score: torch.Tensor, ratio: float | None, dist_fn) -> tuple[torch.Te
     keep[cand] = first[nn01[cand]] == cand
     if ratio is not None:
         # Lowe's test in both directions: best < ratio * second best, among the candidates of image 1 for i and
-        # among the candidates of image 0 for j. With a single candidate there is no second best: it passes.
+        # among the candidates of image 0 for j. With a single candidate there is no second best: it passes. The
+        # second best is the maximum once the best entry is set aside (-inf): two fast reductions instead of a
+        # top-2 (the column one strided), the same values, exact ties included. ``score`` is the caller's scratch.
         if n1 > 1:
-            two = score.topk(2, dim=1).values
-            keep &= dist_fn(two[:, 0]) < ratio * dist_fn(two[:, 1])
+            score[ids0, nn01] = -math.inf
+            keep &= dist_fn(best01) < ratio * dist_fn(score.amax(dim=1))
+            score[ids0, nn01] = best01
         if n0 > 1:
-            two = score.topk(2, dim=0).values  # (2, N1)
-            keep &= (dist_fn(two[0]) < ratio * dist_fn(two[1]))[nn01]
+            cand = ids0[keep]  # one per column: the mutual match of that column
+            score[cand, nn01[cand]] = -math.inf
+            second = score.amax(dim=0)[nn01[cand]]
+            keep[cand] = dist_fn(best01[cand]) < ratio * dist_fn(second)
     return torch.stack([ids0[keep], nn01[keep]], dim=1), best01[keep]
 
 

@@ -84,6 +84,39 @@ def test_ratio_test_removes_ambiguous_matches():
     assert kept == clean
 
 
+def reference_mutual(sim: np.ndarray, ratio: float | None) -> set[tuple[int, int]]:
+    """Mutual NN with the two-way ratio test, element by element over the same similarity matrix (sorted rows and
+    columns, first index among ties)."""
+    dist = np.sqrt(np.clip(2.0 - 2.0 * sim.astype(np.float64), 0.0, None))
+    out = set()
+    for i in range(sim.shape[0]):
+        j = int(np.argmax(sim[i]))
+        if int(np.argmax(sim[:, j])) != i:
+            continue
+        if ratio is not None:
+            row, col = np.sort(dist[i]), np.sort(dist[:, j])
+            if len(row) > 1 and not row[0] < ratio * row[1]:
+                continue
+            if len(col) > 1 and not col[0] < ratio * col[1]:
+                continue
+        out.add((i, j))
+    return out
+
+
+@pytest.mark.parametrize("ratio", [None, 0.8, 0.95, 1.0])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_matches_equal_an_element_by_element_reference(ratio, seed):
+    rng = np.random.default_rng(seed)
+    desc1 = random_descriptors(300, d=16, seed=seed)
+    desc0 = unit(desc1[rng.integers(0, 300, 260)] + 0.2 * rng.normal(size=(260, 16)))
+    desc0[:20] = desc1[rng.integers(0, 300, 20)]  # exact copies: ties in rows and columns
+    desc1[rng.integers(0, 300, 10)] = desc1[rng.integers(0, 300, 10)]
+    sim = torch.from_numpy(desc0) @ torch.from_numpy(desc1).t()
+    matches, scores = mutual_nn_match(desc0, desc1, ratio=ratio)
+    assert {tuple(m) for m in matches.tolist()} == reference_mutual(sim.numpy(), ratio)
+    np.testing.assert_array_equal(scores, sim.numpy()[matches[:, 0], matches[:, 1]])
+
+
 def test_min_similarity_removes_weak_matches():
     desc0 = random_descriptors(40, seed=9)
     desc1 = desc0.copy()
