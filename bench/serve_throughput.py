@@ -6,7 +6,8 @@
    sending 640x480 JPEGs, batching on; ratio to 1.;
 3. the same load with ``--max-batch-size 1`` (batching off); ratio of 2. to 3.;
 4. p50/p95/p99 latency at 1, 4 and 16 concurrent clients (batching on);
-5. response bytes per image: msgpack float32, msgpack float16 descriptors, JSON.
+5. response bytes per image: msgpack float32, msgpack float16 descriptors, JSON;
+6. CPU seconds of the server process and of the load generator during 2., per image and in cores.
 
     .venv/bin/python bench/serve_throughput.py                     # ALIKE-N of --shared-weights if present
     .venv/bin/python bench/serve_throughput.py --duration 10 --device cuda --data DIR --shared-weights DIR
@@ -17,14 +18,16 @@ Only loopback traffic; every loop is bounded by ``--duration`` seconds and ``--m
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import multiprocessing
 import os
 import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -35,6 +38,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import http_load  # noqa: E402
 from shared_paths import add_path_flags  # noqa: E402
 
 import glfeat  # noqa: E402
@@ -96,6 +100,22 @@ def in_process(
 
 
 # ---------------------------------------------------------------------------------------------------- server
+def process_cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (Linux ``/proc``)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@contextlib.contextmanager
+def cpu_seconds(server_pid: int):
+    """CPU seconds of the server process over the block, and the block's wall time."""
+    out: dict[str, float] = {}
+    server, wall = process_cpu_seconds(server_pid), time.perf_counter()
+    yield out
+    out["server"] = process_cpu_seconds(server_pid) - server
+    out["wall"] = time.perf_counter() - wall
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -138,40 +158,34 @@ class Server:
             self.proc.wait(30)
 
 
-def load(url: str, bodies: list[bytes], clients: int, duration: float, max_requests: int, query: str = "") -> dict:
-    """``clients`` threads posting JPEGs back to back for ``duration`` s: latencies (s), errors, elapsed (s)."""
-    latencies: list[float] = []
-    errors: list[int] = []
-    lock = threading.Lock()
-    stop_at = time.perf_counter() + duration
-    counter = iter(range(max_requests))
+class LoadGenerator:
+    """:func:`http_load.load` in ``processes`` processes at once (started once, reused for every window), the
+    clients and the request cap shared out between them: one Python process parsing 2.6 MB responses for 16 client
+    threads holds its GIL long enough to leave the server idle between requests."""
 
-    def client(index: int) -> None:
-        with httpx.Client(base_url=url, timeout=120) as http:
-            while time.perf_counter() < stop_at:
-                try:
-                    n = next(counter)
-                except StopIteration:
-                    return
-                t = time.perf_counter()
-                r = http.post("/extract" + query, content=bodies[(n + index) % len(bodies)],
-                              headers={"content-type": "image/jpeg"})  # fmt: skip
-                _ = r.content
-                with lock:
-                    (latencies if r.status_code == 200 else errors).append(
-                        time.perf_counter() - t if r.status_code == 200 else r.status_code
-                    )
+    def __init__(self, processes: int) -> None:
+        self.processes = processes
+        self.pool = ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn"))
+        list(self.pool.map(http_load.ready, range(processes)))  # the processes exist and have imported httpx
 
-    # one request per client first, so connections are open and the server is warm
-    with httpx.Client(base_url=url, timeout=120) as http:
-        http.post("/extract" + query, content=bodies[0], headers={"content-type": "image/jpeg"})
-    start = time.perf_counter()
-    threads = [threading.Thread(target=client, args=(i,)) for i in range(clients)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(duration + 300)
-    return {"latencies": latencies, "errors": errors, "elapsed": time.perf_counter() - start}
+    def load(self, url: str, bodies: list[bytes], clients: int, duration: float, max_requests: int, query: str = ""):
+        """Like :func:`http_load.load`, over all processes: latencies, errors, elapsed (s) and CPU seconds."""
+        share = [clients // self.processes + (i < clients % self.processes) for i in range(self.processes)]
+        jobs = [
+            self.pool.submit(http_load.load, url, bodies, n, duration, max(1, max_requests * n // clients), query, i)
+            for i, n in enumerate(share)
+            if n
+        ]
+        runs = [job.result() for job in jobs]
+        return {
+            "latencies": [t for r in runs for t in r["latencies"]],
+            "errors": [e for r in runs for e in r["errors"]],
+            "elapsed": max(r["elapsed"] for r in runs),
+            "cpu_s": sum(r["cpu_s"] for r in runs),
+        }
+
+    def close(self) -> None:
+        self.pool.shutdown()
 
 
 def summary(runs: list[dict], clients: int) -> dict:
@@ -214,7 +228,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--images", type=int, default=32, help="distinct 640x480 images")
     ap.add_argument("--clients", type=int, default=16)
     ap.add_argument("--max-batch-size", type=int, default=8)
-    ap.add_argument("--max-delay-ms", type=float, default=10.0)
+    ap.add_argument("--max-delay-ms", type=float, default=None, help="the servers' (default: the service's own)")
+    ap.add_argument("--client-processes", type=int, default=4, help="load generator processes sharing the clients")
     ap.add_argument("--duration", type=float, default=30.0, help="seconds per throughput measurement, all rounds")
     ap.add_argument("--rounds", type=int, default=3, help="alternating windows per measurement")
     ap.add_argument("--max-requests", type=int, default=5000, help="cap per phase")
@@ -244,14 +259,17 @@ def main(argv: list[str] | None = None) -> int:
     print(f"# weights {model.weights_name}, device {args.device}, {len(images)} images 640x480", flush=True)
     # Both servers stay up; the three throughput measurements alternate in short windows, round after round, so
     # that load from elsewhere on the machine hits all three alike.
-    common = {"max_delay_ms": args.max_delay_ms, "max_queue": 256}
+    common = {} if args.max_delay_ms is None else {"max_delay_ms": args.max_delay_ms}
     window = args.duration / args.rounds
+    loader = LoadGenerator(args.client_processes)
     with (
+        contextlib.closing(loader),
         Server(weights, args.device, args.threads, max_batch_size=args.max_batch_size, **common) as on_server,
         Server(weights, args.device, args.threads, max_batch_size=1, **common) as off_server,
     ):
         model.extract_batch(images[: args.max_batch_size], batch_size=args.max_batch_size)  # warm-up
         base_done = base_s = single_done = single_s = par_done = par_s = 0.0
+        cpu_on: dict[str, float] = {}
         on_runs, off_runs = [], []
         cores = torch.get_num_threads()
         for r in range(args.rounds):
@@ -262,8 +280,11 @@ def main(argv: list[str] | None = None) -> int:
             par_done, par_s = par_done + donep, par_s + secondsp
             done1, seconds1 = in_process(model, images, 1, window, args.max_requests)
             single_done, single_s = single_done + done1, single_s + seconds1
-            on_runs.append(load(on_server.url, bodies, args.clients, window, args.max_requests, query))
-            off_runs.append(load(off_server.url, bodies, args.clients, window, args.max_requests, query))
+            with cpu_seconds(on_server.proc.pid) as cpu:
+                on_runs.append(loader.load(on_server.url, bodies, args.clients, window, args.max_requests, query))
+            cpu = {**cpu, "load_generator": on_runs[-1]["cpu_s"], "load_wall": on_runs[-1]["elapsed"]}
+            cpu_on = {k: cpu_on.get(k, 0.0) + v for k, v in cpu.items()}
+            off_runs.append(loader.load(off_server.url, bodies, args.clients, window, args.max_requests, query))
             rate_on = len(on_runs[-1]["latencies"]) / on_runs[-1]["elapsed"]
             rate_off = len(off_runs[-1]["latencies"]) / off_runs[-1]["elapsed"]
             print(f"round {r + 1}/{args.rounds}: in-process {done / seconds:.2f} ({cores} workers "
@@ -277,15 +298,23 @@ def main(argv: list[str] | None = None) -> int:
         figures["in_process_extract_batch_images_per_s"] = base
         figures["http_batching_on"] = {**on, "mean_batch_size": batch_histogram(on_server.url)}
         figures["http_batching_off"] = off
+        served = sum(len(run["latencies"]) for run in on_runs)
+        figures["http_batching_on_cpu"] = {
+            "cores_server": cpu_on["server"] / cpu_on["wall"],
+            "cores_load_generator": cpu_on["load_generator"] / cpu_on["load_wall"],
+            "ms_per_image_server": cpu_on["server"] / cpu_on["wall"] * cpu_on["load_wall"] / served * 1e3,
+            "ms_per_image_load_generator": cpu_on["load_generator"] / served * 1e3,
+        }
         print(f"in-process extract_batch(batch_size={args.max_batch_size}): {base:.2f} images/s")
         print(f"in-process extract_batch({args.max_batch_size} images, 1 per call, {cores} workers x 1 thread): "
               f"{par:.2f} images/s")  # fmt: skip
         print(f"in-process extract_batch(batch_size=1): {single:.2f} images/s")
         print(f"HTTP {args.clients} clients, batching on : {json.dumps(figures['http_batching_on'])}")
         print(f"HTTP {args.clients} clients, batching off: {json.dumps(off)}", flush=True)
+        print(f"HTTP {args.clients} clients, batching on, CPU: {json.dumps(figures['http_batching_on_cpu'])}")
         figures["latency"] = {str(args.clients): on}
         for clients in (1, 4):
-            res = summary([load(on_server.url, bodies, clients, window, args.max_requests, query)], clients)
+            res = summary([loader.load(on_server.url, bodies, clients, window, args.max_requests, query)], clients)
             figures["latency"][str(clients)] = res
             print(f"latency {clients:>2} clients: {json.dumps(res)}", flush=True)
         figures["payload_bytes_per_image"] = payload_bytes(on_server.url, bodies[0])
