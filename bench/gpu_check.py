@@ -21,9 +21,9 @@ Writes ``gpu_check.json`` and ``gpu_check.md`` (one table) to ``--out``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
-import multiprocessing
 import platform
 import sys
 import time
@@ -36,7 +36,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
 
-from serve_throughput import Server, jpeg, load, load_images, summary  # noqa: E402
+import http_load  # noqa: E402
+from serve_throughput import LoadGenerator, Server, jpeg, load_images, summary  # noqa: E402
 from shared_paths import add_path_flags  # noqa: E402
 
 import glfeat  # noqa: E402
@@ -148,27 +149,16 @@ def with_compile(model: glfeat.GLFeat, image: np.ndarray, batches: list[int], se
 
 
 # ------------------------------------------------------------------------------------------------------ served
-def _load_worker(args) -> dict:
-    return load(*args)
-
-
 def served(device: str, weights: str | None, bodies: list[bytes], clients: int, seconds: float, batch: int) -> dict:
     """64 loopback clients (4 processes x 16 threads, so that the load generator is not the limit)."""
-    procs = min(4, clients)
     flags = {"max_batch_size": batch, "max_batch_pixels": batch * 640 * 480, "max_queue": 4 * clients}
-    with Server(weights, device, None, **flags) as server:
+    loader = LoadGenerator(min(4, clients))
+    with contextlib.closing(loader), Server(weights, device, None, **flags) as server:
         # warm: every (size, batch) the run will see
-        load(server.url, bodies, clients // procs, 2.0, 10_000)
+        http_load.load(server.url, bodies, clients // loader.processes, 2.0, 10_000)
         before = batch_counts(server.url)
-        ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(procs) as pool:
-            runs = pool.map(_load_worker, [(server.url, bodies, clients // procs, seconds, 1_000_000)] * procs)
+        merged = loader.load(server.url, bodies, clients, seconds, 1_000_000)
         after = batch_counts(server.url)
-    merged = {
-        "latencies": [t for r in runs for t in r["latencies"]],
-        "errors": [e for r in runs for e in r["errors"]],
-        "elapsed": max(r["elapsed"] for r in runs),
-    }
     out = summary([merged], clients)
     images, batches = after[0] - before[0], after[1] - before[1]
     out["mean_batch_size"] = images / batches if batches else math.nan
