@@ -168,7 +168,10 @@ class Batcher:
         on_batch: called on the inference thread after each group with ``(size, inference_s, queue_waits_s)``.
         device: the device ``run_batch`` runs on (the label of its measured speed).
         drain_window_s: the recent window over which the drain rate (images per second) is measured.
-        thread_init: called once on the inference thread when it starts (e.g. to lower its CPU priority).
+        thread_init: called once on each inference thread when it starts (e.g. to lower its CPU priority).
+        consumers: inference threads, each gathering and running its own batches (CPU: one per core, so that a free
+            core takes the next images while another still runs its own). A thread that finds other threads idle
+            takes only its share of the queued jobs, so that they all get work.
     """
 
     def __init__(
@@ -183,9 +186,10 @@ class Batcher:
         device: str = "default",
         drain_window_s: float = 10.0,
         thread_init: Callable[[], None] | None = None,
+        consumers: int = 1,
     ) -> None:
-        if max_batch_size < 1 or max_queue < 1 or max_batch_pixels < 1 or max_delay_s < 0:
-            raise ValueError("max_batch_size, max_queue and max_batch_pixels must be >= 1, max_delay_s >= 0")
+        if max_batch_size < 1 or max_queue < 1 or max_batch_pixels < 1 or max_delay_s < 0 or consumers < 1:
+            raise ValueError("max_batch_size, max_queue, max_batch_pixels and consumers must be >= 1, max_delay_s >= 0")
         self.run_batch = run_batch
         self.max_batch_size = max_batch_size
         self.max_delay_s = max_delay_s
@@ -195,12 +199,15 @@ class Batcher:
         self.device = device
         self.drain_window_s = drain_window_s
         self.thread_init = thread_init
+        self.consumers = consumers
         self.slots = Slots(max_queue, "images", self._retry_after_for)
         self._jobs: collections.deque[_Job] = collections.deque()
         self._cond = threading.Condition()
         self._accepting = False
         self._stopping = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._threads: list[threading.Thread] = []
+        self._idle = 0  # inference threads waiting in _gather (under _cond)
+        self._calls_lock = threading.Lock()
         self._started = time.monotonic()
         self._speed: dict[str, float] = {}  # device -> moving average of seconds per network-input pixel
         self._recent: dict[str, collections.deque[float]] = {}  # device -> the last RECENT samples
@@ -211,13 +218,17 @@ class Batcher:
 
     # ------------------------------------------------------------------------------------------------ lifecycle
     def start(self) -> None:
-        """Start the inference thread (idempotent)."""
-        if self._thread is not None:
+        """Start the inference threads (idempotent)."""
+        if self._threads:
             return
         self._stopping.clear()
         self._started = time.monotonic()
-        self._thread = threading.Thread(target=self._loop, name="glfeat-inference", daemon=True)
-        self._thread.start()
+        names = (
+            ["glfeat-inference"] if self.consumers == 1 else [f"glfeat-inference_{i}" for i in range(self.consumers)]
+        )
+        self._threads = [threading.Thread(target=self._loop, name=name, daemon=True) for name in names]
+        for thread in self._threads:
+            thread.start()
         self._accepting = True
 
     def stop(self, timeout_s: float = 30.0) -> None:
@@ -226,11 +237,12 @@ class Batcher:
         self._stopping.set()
         with self._cond:
             self._cond.notify_all()
-        if self._thread is not None:
-            self._thread.join(timeout_s)
-            if self._thread.is_alive():
-                log.warning("inference thread still busy after %.1f s at shutdown", timeout_s)
-            self._thread = None
+        end = time.monotonic() + timeout_s
+        for thread in self._threads:
+            thread.join(max(end - time.monotonic(), 0.0))
+            if thread.is_alive():
+                log.warning("inference thread %s still busy after %.1f s at shutdown", thread.name, timeout_s)
+        self._threads = []
         with self._cond:
             left, self._jobs = list(self._jobs), collections.deque()
         for job in left:
@@ -238,7 +250,7 @@ class Batcher:
 
     @property
     def running(self) -> bool:
-        return self._accepting and self._thread is not None and self._thread.is_alive()
+        return self._accepting and bool(self._threads) and all(t.is_alive() for t in self._threads)
 
     @property
     def queue_depth(self) -> int:
@@ -402,15 +414,23 @@ class Batcher:
     def _gather(self) -> list[_Job]:
         """Block (with a timeout) for the first live job, then take more until size, pixels or the delay run out."""
         with self._cond:
-            first, _ = self._next_live(0)
-            if first is None:
-                self._cond.wait(POLL_S)
+            self._idle += 1
+            try:
                 first, _ = self._next_live(0)
                 if first is None:
-                    return []
+                    self._cond.wait(POLL_S)
+                    first, _ = self._next_live(0)
+                    if first is None:
+                        return []
+                # when other inference threads are idle too: this thread's share of what is queued, no wait for more
+                size = self.max_batch_size
+                if self._idle > 1:
+                    size = min(size, math.ceil((len(self._jobs) + 1) / self._idle))
+            finally:
+                self._idle -= 1
             batch, pixels = [first], first.pixels
             close_at = time.monotonic() + self.max_delay_s
-            while len(batch) < self.max_batch_size:
+            while len(batch) < size:
                 job, blocked = self._next_live(pixels)
                 if blocked:
                     break
@@ -447,7 +467,8 @@ class Batcher:
 
     def _run_group(self, jobs: list[_Job]) -> None:
         start = time.monotonic()
-        self.network_calls += 1
+        with self._calls_lock:
+            self.network_calls += 1
         try:
             results = list(self.run_batch([j.payload for j in jobs]))
             if len(results) != len(jobs):

@@ -118,6 +118,7 @@ class Runtime:
         self.model_info: dict[str, Any] = {}
         self.inference_workers = 1
         self.network_batch_size: int | None = None
+        self.consumers = 1  # inference threads of the batcher
         self.torch_threads = 0
         self._threads_before = 0
         self.precision = settings.precision  # resolved on the model's device in setup
@@ -135,9 +136,12 @@ class Runtime:
         if self.model.device.type == "cuda":
             self.inference_workers = s.inference_workers or 1
             self.network_batch_size = s.network_batch_size or s.max_batch_size
+            self.consumers = 1  # one thread feeds the device; its batch's groups share the workers
         else:  # one image per call and one worker per core: small convolutions scale poorly over intra-op threads
             self.inference_workers = s.inference_workers or cores
             self.network_batch_size = s.network_batch_size or 1
+            # each worker gathers and runs its own batches: no core waits for another's last image of a batch
+            self.consumers = self.inference_workers
         threads = s.torch_threads or max(1, cores // self.inference_workers)
         torch.set_num_threads(threads)  # applies to every thread's first parallel region from now on
         self.model.cpu_threads = threads  # each extraction call on the CPU runs with these
@@ -162,6 +166,7 @@ class Runtime:
             on_batch=self.metrics.observe_batch,
             device=str(self.model.device),
             thread_init=init,
+            consumers=self.consumers,
         )
         self.metrics.bind(self.batcher, self.model.device, self.match_slots)
         self.batcher.start()
@@ -249,7 +254,8 @@ class Runtime:
         return prepared
 
     def _predict(self, items: list[pipeline.Prepared]):
-        return pipeline.predict(self.model, items, self.inference_workers, self.network_batch_size)
+        workers = max(1, self.inference_workers // self.consumers)
+        return pipeline.predict(self.model, items, workers, self.network_batch_size)
 
     async def extract_all(
         self,

@@ -53,8 +53,9 @@ class Settings(BaseSettings):
         None,
         ge=1,
         le=64,
-        description="threads that run parts of a batch at once (default: 1 on CUDA; on CPU one per core, each "
-        "with one torch thread: small convolutions scale poorly across intra-op threads)",
+        description="threads that run network calls at once (default: 1 on CUDA, sharing each batch; on CPU one "
+        "per core, each with one torch thread, gathering and running its own batches: small convolutions scale "
+        "poorly across intra-op threads)",
     )
     warmup: bool = Field(True, description="run one warm-up pass before /readyz turns ready")
     retain_freed_memory: bool = Field(

@@ -221,3 +221,72 @@ def test_overload_answers_503_and_the_service_recovers():
             assert sample(text, "glfeat_images_in_flight") == 0
     finally:
         gate.remove()
+
+
+# ----------------------------------------------------------------------------------- several inference threads
+def test_consumers_run_their_own_batches_at_once():
+    """Two inference threads: while one is held inside its network call, the other still runs the next batch."""
+    release = __import__("threading").Event()
+    entered = []
+
+    def run(payloads):
+        entered.append(tuple(payloads))
+        if payloads == ["hold"]:
+            assert release.wait(WAIT_S)
+        return payloads
+
+    batcher = Batcher(run, max_batch_size=4, max_delay_s=0.0, max_batch_pixels=100, max_queue=16, consumers=2)
+    batcher.start()
+    try:
+        assert len(batcher._threads) == 2 and batcher.running
+
+        async def scenario():
+            deadline = time.monotonic() + WAIT_S
+            held = asyncio.ensure_future(batcher.submit("hold", "k", 1, deadline))
+            while not entered:
+                await asyncio.sleep(0.005)
+            # the first thread is inside its call: these run on the other one, before the first is released
+            rest = await asyncio.gather(*(batcher.submit(p, "k", 1, deadline) for p in ("a", "b", "c")))
+            assert not held.done()
+            release.set()
+            return [(await held).value, *(d.value for d in rest)]
+
+        assert _run(scenario()) == ["hold", "a", "b", "c"]
+    finally:
+        release.set()
+        batcher.stop(timeout_s=WAIT_S)
+    assert not batcher.running
+
+
+def test_consumers_run_every_job_once_with_its_own_result():
+    calls = []
+
+    def run(payloads):
+        calls.append(len(payloads))
+        time.sleep(0.001)
+        return [p * 2 for p in payloads]
+
+    batcher = Batcher(run, max_batch_size=8, max_delay_s=0.002, max_batch_pixels=10**6, max_queue=512, consumers=3)
+    batcher.start()
+    try:
+
+        async def scenario():
+            deadline = time.monotonic() + WAIT_S
+            return await asyncio.gather(*(batcher.submit(i, "k", 1, deadline) for i in range(300)))
+
+        done = _run(scenario())
+    finally:
+        batcher.stop(timeout_s=WAIT_S)
+    assert [d.value for d in done] == [2 * i for i in range(300)]
+    assert sum(calls) == 300 and max(calls) <= 8 and batcher.network_calls == len(calls)
+
+
+def test_on_cpu_each_inference_worker_is_a_batcher_thread(model):
+    with serve(Settings(inference_workers=2, max_delay_ms=1.0), model=model) as client:
+        runtime = client.app.state.runtime
+        assert runtime.consumers == 2 and len(runtime.batcher._threads) == 2
+        images = [make_image(160, 120, seed=s) for s in range(6)]
+        responses = _post_all(client, [encode(im) for im in images])
+        for image, r in zip(images, responses, strict=True):
+            assert r.status_code == 200, r.text
+            assert_same_features(wire.decode_extract(r.content), model.extract(image).numpy())

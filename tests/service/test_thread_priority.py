@@ -28,9 +28,9 @@ def test_worker_and_inference_threads_are_niced_and_the_event_loop_is_not():
         assert client.post("/extract", content=encode(make_image(64, 48)), headers=PNG).status_code == 200
         runtime = client.app.state.runtime
         workers = [t.native_id for t in runtime.pool._threads]
-        inference = runtime.batcher._thread.native_id
-        assert workers
-        assert {nice_of(tid) for tid in [*workers, inference]} == {min(loop_nice + 7, 19)}
+        inference = [t.native_id for t in runtime.batcher._threads]
+        assert workers and inference
+        assert {nice_of(tid) for tid in [*workers, *inference]} == {min(loop_nice + 7, 19)}
     assert nice_of(threading.get_native_id()) == loop_nice
 
 
@@ -38,9 +38,9 @@ def test_by_default_the_workers_are_niced_by_10():
     loop_nice = nice_of(threading.get_native_id())
     with serve(Settings(max_delay_ms=1.0)) as client:
         runtime = client.app.state.runtime
-        assert {nice_of(t.native_id) for t in runtime.pool._threads} | {nice_of(runtime.batcher._thread.native_id)} == {
-            min(loop_nice + 10, 19)
-        }
+        assert {nice_of(t.native_id) for t in runtime.pool._threads} | {
+            nice_of(t.native_id) for t in runtime.batcher._threads
+        } == {min(loop_nice + 10, 19)}
     assert nice_of(threading.get_native_id()) == loop_nice
 
 
@@ -48,6 +48,6 @@ def test_worker_nice_0_leaves_every_thread_as_it_was():
     loop_nice = nice_of(threading.get_native_id())
     with serve(Settings(max_delay_ms=1.0, worker_nice=0)) as client:
         runtime = client.app.state.runtime
-        assert {nice_of(t.native_id) for t in runtime.pool._threads} | {nice_of(runtime.batcher._thread.native_id)} == {
-            loop_nice
-        }
+        assert {nice_of(t.native_id) for t in runtime.pool._threads} | {
+            nice_of(t.native_id) for t in runtime.batcher._threads
+        } == {loop_nice}
