@@ -44,13 +44,15 @@ class LocalService:
 
 
 @contextlib.contextmanager
-def local_service(*flags: str, env: dict | None = None, ready_timeout: float = 300.0) -> Iterator[LocalService]:
-    """The service with ``flags`` and ``env`` (on top of the environment), ready; ``SystemExit`` with its log when it
-    exits or is not ready within ``ready_timeout`` seconds."""
+def local_service(
+    *flags: str, env: dict | None = None, ready_timeout: float = 300.0, cwd: Path = ROOT
+) -> Iterator[LocalService]:
+    """The service with ``flags`` and ``env`` (on top of the environment), run in ``cwd`` (whose ``glfeat`` package
+    it imports), ready; ``SystemExit`` with its log when it exits or is not ready within ``ready_timeout`` seconds."""
     port = free_port()
     log_file = tempfile.TemporaryFile("w+")  # noqa: SIM115 (read while and after the server runs)
     cmd = [sys.executable, "-m", "glfeat_service", "--host", "127.0.0.1", "--port", str(port), *flags]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env={**os.environ, **(env or {})}, stdout=log_file, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(cmd, cwd=cwd, env={**os.environ, **(env or {})}, stdout=log_file, stderr=subprocess.STDOUT)
     service = LocalService(proc, port, log_file)
     try:
         end = time.monotonic() + ready_timeout
