@@ -32,6 +32,7 @@ from .options import ExtractOptions, MatchOptions, parse_scales, specs
 
 DEFAULT_URL = "http://127.0.0.1:8000"
 EXIT_OK, EXIT_PARTIAL, EXIT_USAGE, EXIT_SERVICE, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_BROKEN_PIPE = 128 + signal.SIGPIPE  # what a shell reports for a command stopped by SIGPIPE
 
 
 def _add_option_flags(parser: argparse.ArgumentParser, cls, skip=()) -> None:
@@ -421,6 +422,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, TypeError, FileNotFoundError, ImportError) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
+    except BrokenPipeError:
+        # the reader of the output left early (``| head``): no traceback, and none at exit when Python flushes
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
 
 
 if __name__ == "__main__":

@@ -5,7 +5,11 @@ from __future__ import annotations
 
 import asyncio
 import io
+import os
+import subprocess
+import sys
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -27,6 +31,8 @@ from glfeat_client import (
     wire,
 )
 from glfeat_client.images import oriented_size
+
+from .conftest import WAIT_S
 
 
 def same(a: wire.ExtractResult, b: wire.ExtractResult) -> bool:
@@ -263,3 +269,18 @@ def test_async_client_gives_the_same_results(client, url, photos):
     assert same(one, want[photos[0].name])
     assert set(many) == set(want) and all(same(many[k], want[k]) for k in want)
     assert np.array_equal(m.matches, client.match(want[photos[0].name], want[photos[1].name]).matches)
+
+
+def test_cli_output_closed_by_its_reader_exits_141_without_a_traceback(url):
+    """``glfeat-client info | head -c 1``: the reader closes the pipe before the output is written."""
+    script = Path(sys.executable).with_name("glfeat-client")
+    command = [str(script)] if script.is_file() else [sys.executable, "-m", "glfeat_client.cli"]
+    read, write = os.pipe()
+    os.close(read)  # nobody will read: the first write fails with EPIPE
+    try:
+        proc = subprocess.run([*command, "info", "--url", url], stdout=write, stderr=subprocess.PIPE, text=True,
+                              timeout=WAIT_S, check=False)  # fmt: skip
+    finally:
+        os.close(write)
+    assert proc.returncode == 141, proc.stderr
+    assert "Traceback" not in proc.stderr and "Exception ignored" not in proc.stderr, proc.stderr
