@@ -27,16 +27,11 @@ from pathlib import Path
 import cv2
 import httpx
 import numpy as np
+from local_service import free_port
 
 from glfeat_contract import wire
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def png(seed: int) -> bytes:

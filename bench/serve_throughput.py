@@ -22,9 +22,6 @@ import contextlib
 import json
 import multiprocessing
 import os
-import signal
-import socket
-import subprocess
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -39,6 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import http_load  # noqa: E402
+from local_service import local_service  # noqa: E402
 from shared_paths import add_path_flags  # noqa: E402
 
 import glfeat  # noqa: E402
@@ -116,46 +114,16 @@ def cpu_seconds(server_pid: int):
     out["wall"] = time.perf_counter() - wall
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Server:
-    """``python -m glfeat_service`` on a free loopback port, stopped (SIGTERM) on exit."""
-
-    def __init__(self, weights: str | None, device: str, threads: int | None, **flags) -> None:
-        self.url = f"http://127.0.0.1:{free_port()}"
-        cmd = [sys.executable, "-m", "glfeat_service", "--port", self.url.rsplit(":", 1)[1], "--log-level", "warning",
-               "--device", device]  # fmt: skip
-        cmd += ["--weights", weights] if weights else ["--allow-random-weights"]
-        if threads:
-            cmd += ["--torch-threads", str(threads)]
-        for k, v in flags.items():
-            cmd += [f"--{k.replace('_', '-')}", str(v)]
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
-
-    def __enter__(self) -> Server:
-        end = time.monotonic() + 180
-        while time.monotonic() < end:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited with {self.proc.returncode}")
-            try:
-                if httpx.get(self.url + "/readyz", timeout=2).status_code == 200:
-                    return self
-            except httpx.TransportError:
-                pass
-            time.sleep(0.2)
-        raise RuntimeError("server not ready in time")
-
-    def __exit__(self, *exc) -> None:
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(60)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(30)
+def Server(weights: str | None, device: str, threads: int | None, **flags):
+    """``python -m glfeat_service`` on a free loopback port (:func:`local_service.local_service`) with ``flags`` as
+    its command-line options, until the block ends."""
+    args = ["--device", device, "--log-level", "warning"]
+    args += ["--weights", weights] if weights else ["--allow-random-weights"]
+    if threads:
+        args += ["--torch-threads", str(threads)]
+    for k, v in flags.items():
+        args += [f"--{k.replace('_', '-')}", str(v)]
+    return local_service(*args, ready_timeout=180)
 
 
 class LoadGenerator:
