@@ -1,6 +1,6 @@
 """How fast a stopping server tells its load balancer: SIGTERM -> first ``/readyz`` 503 on a new connection.
 
-    python bench/drain.py [--runs 3] [--grace 3] [--in-flight 3] [--images 8] [--torch-threads 1]
+    python bench/drain.py [--runs 3] [--grace 3] [--in-flight 4] [--images 24] [--torch-threads 1]
 
 Each run starts ``python -m glfeat_service`` on a free loopback port (random weights allowed, one torch thread, two
 images per network call), puts ``--in-flight`` slow ``/extract/batch`` requests of ``--images`` 640 x 480 images in
@@ -74,6 +74,7 @@ def one_run(args, body: bytes, log: Path) -> dict:
         sys.executable, "-m", "glfeat_service", "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning",
         "--allow-random-weights", "--torch-threads", str(args.torch_threads), "--inference-workers", "1",
         "--max-batch-size", "2", "--shutdown-grace-s", str(args.grace),
+        "--max-queue", str(max(64, args.in_flight * args.images)),
     ]  # fmt: skip
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     with log.open("wb") as out:
@@ -128,8 +129,8 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--grace", type=float, default=3.0, help="--shutdown-grace-s of the server")
-    ap.add_argument("--in-flight", type=int, default=3, help="slow requests in flight at the signal")
-    ap.add_argument("--images", type=int, default=8, help="640 x 480 images per slow request")
+    ap.add_argument("--in-flight", type=int, default=4, help="slow requests in flight at the signal")
+    ap.add_argument("--images", type=int, default=24, help="640 x 480 images per slow request")
     ap.add_argument("--torch-threads", type=int, default=1)
     args = ap.parse_args(argv)
     body = wire.encode_images([png(s) for s in range(args.images)])
