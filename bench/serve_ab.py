@@ -1,12 +1,14 @@
-"""Served throughput of two checkouts of the service under the same load, in alternating windows of one run: the way
-to tell a few per cent apart on a machine whose speed drifts by more than that between runs.
+"""Served throughput of two checkouts, or two settings, of the service under the same load, in alternating windows of
+one run: the way to tell a few per cent apart on a machine whose speed drifts by more than that between runs.
 
-Both servers (``python -m glfeat_service`` of each checkout, their CPU defaults) stay up; ``--rounds`` times each
+Both servers (``python -m glfeat_service`` of each checkout, their CPU defaults plus any ``--baseline-env`` /
+``--candidate-env`` settings) stay up; ``--rounds`` times each
 gets ``--window`` seconds of ``--clients`` loopback clients sending 640x480 JPEGs (the load of
 ``serve_throughput.py``, from 4 processes). Prints images/s per window and the ratio of the sums.
 
     git worktree add /tmp/glfeat-base main        # the baseline: any other checkout of this repository
     .venv/bin/python bench/serve_ab.py --baseline /tmp/glfeat-base
+    .venv/bin/python bench/serve_ab.py --candidate-env GLFEAT_DECODE_WORKERS=4   # this checkout, two settings
 
 Only loopback traffic; the load is bounded by ``--rounds`` x ``--window`` seconds per server.
 """
@@ -34,9 +36,22 @@ def checkout_env(checkout: Path) -> dict[str, str]:
     return {"PYTHONPATH": f"{checkout / 'service'}:{checkout / 'contract'}:{checkout}"}
 
 
+def settings_env(pairs: list[str]) -> dict[str, str]:
+    """``NAME=VALUE`` arguments as an environment."""
+    out = {}
+    for pair in pairs:
+        name, sep, value = pair.partition("=")
+        if not sep or not name:
+            raise SystemExit(f"expected NAME=VALUE, got {pair!r}")
+        out[name] = value
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--baseline", type=Path, required=True, help="another checkout of this repository")
+    ap.add_argument("--baseline", type=Path, default=ROOT, help="another checkout of this repository (default: this)")
+    ap.add_argument("--baseline-env", action="append", default=[], metavar="NAME=VALUE", help="a setting (repeatable)")
+    ap.add_argument("--candidate-env", action="append", default=[], metavar="NAME=VALUE", help="a setting (repeatable)")
     ap.add_argument("--candidate", type=Path, default=ROOT, help="the checkout measured against it (this one)")
     ap.add_argument("--clients", type=int, default=16)
     ap.add_argument("--rounds", type=int, default=6)
@@ -47,6 +62,9 @@ def main() -> int:
     for checkout in (args.baseline, args.candidate):
         if not (checkout / "service" / "glfeat_service").is_dir():
             raise SystemExit(f"{checkout} is not a checkout of this repository (no service/glfeat_service)")
+    settings = {"baseline": settings_env(args.baseline_env), "candidate": settings_env(args.candidate_env)}
+    if args.baseline.resolve() == args.candidate.resolve() and settings["baseline"] == settings["candidate"]:
+        raise SystemExit("the baseline and the candidate are the same: give another checkout or other settings")
     weights = alike_n_checkpoint(args.shared_weights)
     env = {"GLFEAT_WEIGHTS": str(weights)} if weights.is_file() else {"GLFEAT_ALLOW_RANDOM_WEIGHTS": "1"}
     bodies = [jpeg(image) for image in load_images(args.data, 32)]
@@ -57,7 +75,9 @@ def main() -> int:
     with contextlib.ExitStack() as stack:
         stack.enter_context(contextlib.closing(loader))
         urls = {
-            name: stack.enter_context(local_service(env={**env, **checkout_env(checkout)}, cwd=checkout.resolve())).url
+            name: stack.enter_context(
+                local_service(env={**env, **settings[name], **checkout_env(checkout)}, cwd=checkout.resolve())
+            ).url
             for name, checkout in zip(names, (args.baseline, args.candidate), strict=True)
         }
         for url in urls.values():  # warm: connections, allocator, speed estimates
