@@ -47,28 +47,26 @@ def load_model(settings: Settings) -> glfeat.GLFeat:
     onnxruntime = settings.backend == "onnxruntime"
     device = settings.device or ("cuda" if torch.cuda.is_available() and not onnxruntime else "cpu")
     try:
-        return glfeat.GLFeat.from_pretrained(settings.weights, device=device, backend=settings.backend)
-    except ImportError as err:  # onnxruntime without the library's onnx extra
-        raise StartupError(str(err)) from None
+        model = glfeat.GLFeat.from_pretrained(settings.weights, device=device)
     except glfeat.WeightsNotFoundError as err:
-        if settings.weights == "default" and settings.allow_random_weights:
-            log.warning("no shipped weights: serving a RANDOMLY INITIALISED model (GLFEAT_ALLOW_RANDOM_WEIGHTS=1)")
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(0)
-                model = glfeat.GLFeat().to(device).eval()
-            if onnxruntime:
-                from glfeat.onnx import use_onnxruntime
+        if not (settings.weights == "default" and settings.allow_random_weights):
+            raise StartupError(
+                f"{err}. Set GLFEAT_WEIGHTS (or --weights) to a checkpoint path, or GLFEAT_ALLOW_RANDOM_WEIGHTS=1 "
+                "(--allow-random-weights) to serve a randomly initialised model for development; its features are "
+                "meaningless."
+            ) from None
+        log.warning("no shipped weights: serving a RANDOMLY INITIALISED model (GLFEAT_ALLOW_RANDOM_WEIGHTS=1)")
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(0)
+            model = glfeat.GLFeat().to(device).eval()
+    if onnxruntime:
+        from glfeat.onnx import use_onnxruntime
 
-                try:
-                    use_onnxruntime(model)
-                except ImportError as import_err:
-                    raise StartupError(str(import_err)) from None
-            return model
-        raise StartupError(
-            f"{err}. Set GLFEAT_WEIGHTS (or --weights) to a checkpoint path, or GLFEAT_ALLOW_RANDOM_WEIGHTS=1 "
-            "(--allow-random-weights) to serve a randomly initialised model for development; its features are "
-            "meaningless."
-        ) from None
+        try:
+            use_onnxruntime(model)
+        except ImportError as err:  # onnxruntime without the library's onnx extra
+            raise StartupError(str(err)) from None
+    return model
 
 
 def lower_thread_priority(nice: int) -> None:
