@@ -22,6 +22,7 @@ from glfeat_contract.options import ExtractOptions
 
 from . import __version__
 from .config import ExtractConfig
+from .features import Features
 from .model import GLFeat
 
 #: The side of the blank image extracted once at construction, so that a bad precision or device fails there.
@@ -44,6 +45,22 @@ def decode(source) -> np.ndarray:
     if bgr is None or bgr.size == 0:
         raise ValueError("cannot decode the image (corrupt, truncated or not an image format OpenCV reads)")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=bgr)
+
+
+def wire_result(
+    features: Features, descriptor_dtype: str | None, model: dict, timings: dict[str, float] | None = None
+) -> wire.ExtractResult:
+    """Numpy features as the service answers them: float32 keypoints and scores, descriptors in
+    ``descriptor_dtype`` (``float16``, else float32)."""
+    dtype = np.float16 if descriptor_dtype == "float16" else np.float32
+    return wire.ExtractResult(
+        keypoints=np.asarray(features.keypoints, np.float32),
+        scores=np.asarray(features.scores, np.float32),
+        descriptors=features.descriptors.astype(dtype, copy=False),
+        image_size=tuple(features.image_size),
+        model=model,
+        timings=timings or {},
+    )
 
 
 class InProcessExtractor:
@@ -88,11 +105,4 @@ class InProcessExtractor:
         """
         image = decode(source)
         features = self.model.extract(image, config=self.config(options)).numpy()
-        dtype = np.float16 if options.descriptor_dtype == "float16" else np.float32
-        return wire.ExtractResult(
-            keypoints=np.asarray(features.keypoints, np.float32),
-            scores=np.asarray(features.scores, np.float32),
-            descriptors=features.descriptors.astype(dtype, copy=False),
-            image_size=tuple(features.image_size),
-            model=dict(self.model_info),
-        )
+        return wire_result(features, options.descriptor_dtype, dict(self.model_info))

@@ -14,8 +14,8 @@ import glfeat
 from glfeat import inference as inf
 from glfeat.config import ExtractConfig
 from glfeat.features import Features
+from glfeat.in_process import wire_result as to_result  # noqa: F401 (the lifecycle's last step)
 from glfeat.model import PreparedImage
-from glfeat_contract import wire
 
 from .decode import prepare_image
 
@@ -46,18 +46,3 @@ def predict(
     """
     out = model.extract_prepared(items, workers=workers, batch_size=network_batch_size, output_device="cpu")
     return [f.numpy() for f in out]
-
-
-def to_result(
-    features: Features, descriptor_dtype: str, model_info: dict, timings: dict[str, float]
-) -> wire.ExtractResult:
-    """Numpy features -> the wire's result object; descriptors cast to ``float32`` or ``float16``."""
-    desc = features.descriptors.astype(np.float16 if descriptor_dtype == "float16" else np.float32, copy=False)
-    return wire.ExtractResult(
-        keypoints=np.asarray(features.keypoints, np.float32),
-        scores=np.asarray(features.scores, np.float32),
-        descriptors=desc,
-        image_size=tuple(features.image_size),
-        model=model_info,
-        timings=timings,
-    )
