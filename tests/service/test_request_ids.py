@@ -5,39 +5,24 @@ only to the allowed origins."""
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import httpx
 import pytest
 
-from .conftest import WAIT_S, encode, make_image
-from .test_uvicorn import ROOT, free_port, stop
+from .conftest import ServiceProcess, encode, make_image
+from .test_uvicorn import stop
 
 ORIGIN = "https://app.example.org"
 
 
-class Server:
-    def __init__(self, log: Path, *flags: str, env: dict | None = None):
-        port = free_port()
-        self.url = f"http://127.0.0.1:{port}"
-        self.log = log
-        cmd = [sys.executable, "-m", "glfeat_service", "--host", "127.0.0.1", "--port", str(port), *flags]
-        with open(log, "wb") as out:
-            self.proc = subprocess.Popen(cmd, cwd=ROOT, env={**os.environ, **(env or {})}, stdout=out, stderr=out)
-        end = time.monotonic() + 2 * WAIT_S
-        while time.monotonic() < end:
-            assert self.proc.poll() is None, log.read_text()[-2000:]
-            try:
-                if httpx.get(self.url + "/readyz", timeout=2.0).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            time.sleep(0.1)
-        raise AssertionError("server not ready in time")
+class Server(ServiceProcess):
+    """The service with ``flags``, ready."""
+
+    def __init__(self, folder: Path, *flags: str) -> None:
+        super().__init__(folder, *flags)
+        self.wait_ready()
 
     def records(self) -> list[dict]:
         return [json.loads(line) for line in self.log.read_text().splitlines() if line.startswith("{")]
@@ -46,7 +31,7 @@ class Server:
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     s = Server(
-        tmp_path_factory.mktemp("ids") / "server.log",
+        tmp_path_factory.mktemp("ids"),
         "--log-format", "json", "--log-level", "info", "--cors-origins", f"{ORIGIN}, https://other.example.org",
     )  # fmt: skip
     yield s
@@ -120,7 +105,7 @@ def test_cors_preflight_for_an_allowed_origin_only(server):
 
 
 def test_no_cors_by_default(tmp_path):
-    s = Server(tmp_path / "server.log", "--log-level", "warning")
+    s = Server(tmp_path, "--log-level", "warning")
     try:
         ask = {"Origin": ORIGIN, "Access-Control-Request-Method": "POST"}
         pre = httpx.request("OPTIONS", s.url + "/extract", headers=ask)
