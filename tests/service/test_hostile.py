@@ -10,11 +10,9 @@ import os
 import re
 import socket
 import struct
-import subprocess
-import sys
-import time
 import zlib
 from dataclasses import dataclass
+from pathlib import Path
 
 import httpx
 import msgpack
@@ -25,8 +23,8 @@ from glfeat_contract import wire
 from glfeat_service.framing import PARSE_ERROR
 from glfeat_service.openapi import Error
 
-from .conftest import WAIT_S, encode, make_image, sample
-from .test_uvicorn import ROOT, free_port, stop
+from .conftest import WAIT_S, ServiceProcess, encode, make_image, sample
+from .test_uvicorn import stop
 
 INTERNALS = re.compile(
     r"0x[0-9a-f]{6,}|\b[A-Z][A-Za-z]*(Error|Exception)\b:?|Traceback|/work/|site-packages|<_io|\.py\b|object at",
@@ -45,27 +43,14 @@ class Answer:
     body: bytes
 
 
-class Server:
-    def __init__(self, log) -> None:
-        port = free_port()
-        self.port, self.url, self.log = port, f"http://127.0.0.1:{port}", log
-        cmd = [sys.executable, "-m", "glfeat_service", "--host", "127.0.0.1", "--port", str(port),
-               "--log-level", "warning", "--allow-random-weights", "--torch-threads", "1", "--max-delay-ms", "1",
-               *LIMITS]  # fmt: skip
-        with open(log, "wb") as out:
-            env = {**os.environ, "PYTHONPATH": str(ROOT)}
-            self.proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=out, stderr=out)
+class Server(ServiceProcess):
+    """The service with random weights and :data:`LIMITS`, ready, with a client of its own."""
+
+    def __init__(self, folder: Path) -> None:
+        super().__init__(folder, "--log-level", "warning", "--allow-random-weights", "--torch-threads", "1",
+                         "--max-delay-ms", "1", *LIMITS)  # fmt: skip
+        self.wait_ready()
         self.http = httpx.Client(base_url=self.url, timeout=WAIT_S)
-        end = time.monotonic() + 2 * WAIT_S
-        while time.monotonic() < end:
-            assert self.proc.poll() is None, log.read_text()[-2000:]
-            try:
-                if self.http.get("/readyz").status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            time.sleep(0.1)
-        raise AssertionError("server not ready in time")
 
     def raw(self, data: bytes, close_write: bool = False, timeout: float = 10.0) -> list[Answer]:
         """Send ``data`` on a new connection and read until the server closes it (or ``timeout``)."""
@@ -118,7 +103,7 @@ def parse_answers(data: bytes) -> list[Answer]:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    s = Server(tmp_path_factory.mktemp("hostile") / "server.log")
+    s = Server(tmp_path_factory.mktemp("hostile"))
     try:
         yield s
     finally:
