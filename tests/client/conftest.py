@@ -185,7 +185,8 @@ class Proxy:
 
     :meth:`pause` closes the listening socket and every open connection, so that connecting is refused (a server
     that went away); :meth:`resume` listens again on the same port; :meth:`pause_for` does both, the second after
-    a delay, in the background.
+    a delay, in the background. With ``hold_after``, the requests to ``/extract`` after the first ``hold_after`` wait
+    (a server that stopped answering) until :meth:`release` or :meth:`close`.
     """
 
     FORWARDED = ("content-type", "accept", "authorization", "x-request-id", "x-request-attempt")
@@ -200,8 +201,10 @@ class Proxy:
         headers: dict[str, str] | None = None,
         token: str | None = None,
         detail: str | None = None,
+        hold_after: int | None = None,
     ):
         self.upstream, self.fail_first, self.retry_after = upstream, fail_first, retry_after
+        self.hold_after, self.extracts, self.released = hold_after, 0, threading.Event()
         self.status, self.extra_headers, self.token, self.detail = status, dict(headers or {}), token, detail
         self.log: list[tuple[str, int]] = []
         self.seen: list[dict[str, str]] = []
@@ -258,6 +261,10 @@ class Proxy:
                     proxy.failed += refuse
                     proxy.log.append((path, 401 if unauthorized else proxy.status if refuse else 0))
                     index = len(proxy.log) - 1
+                    proxy.extracts += path == "/extract"
+                    hold = proxy.hold_after is not None and path == "/extract" and proxy.extracts > proxy.hold_after
+                if hold:
+                    proxy.released.wait(WAIT_S)
                 if unauthorized:
                     self._refuse(401, {"WWW-Authenticate": "Bearer"})
                     return
@@ -329,7 +336,12 @@ class Proxy:
         with self.lock:
             return [h for e, h in zip(self.log, self.seen, strict=True) if path is None or e[0] == path]
 
+    def release(self) -> None:
+        """Let the held requests go on (see ``hold_after``)."""
+        self.released.set()
+
     def close(self):
+        self.release()
         if not self.paused:
             self.server.shutdown()
             self.server.server_close()

@@ -173,15 +173,18 @@ def long_run(client_module, photo_dir, tmp_path_factory) -> tuple[Path, Path, in
 
 
 @pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGKILL], ids=["ctrl-c", "sigkill"])
-def test_interrupted_run_resumes_to_the_uninterrupted_result(how, cli, url, long_run, tmp_path):
-    """Kill the CLI after it has written a few images: the file stays readable with complete images only, and the
-    rerun writes the rest, giving exactly the uninterrupted file."""
+def test_interrupted_run_resumes_to_the_uninterrupted_result(how, cli, url, long_run, make_proxy, tmp_path):
+    """Kill the CLI after it has written a few images (the service behind a proxy that holds every image after the
+    third, so that the run is still going however fast the machine): the file stays readable with complete images
+    only, and the rerun writes the rest, giving exactly the uninterrupted file."""
     photo_dir, reference_h5, n = long_run
     assert n == 48
     out = tmp_path / "features.h5"
+    proxy = make_proxy(url, hold_after=3)
     args = ["extract", photo_dir, "--out", out, "--url", url, "--concurrency", "1", "--max-keypoints", "512", "-v",
             "--no-progress"]  # fmt: skip
-    proc = subprocess.Popen([*cli.command, *map(str, args)], stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    first = [proxy.url if a == url else a for a in args]
+    proc = subprocess.Popen([*cli.command, *map(str, first)], stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     written = []
     end = time.monotonic() + WAIT_S
     try:
@@ -193,8 +196,10 @@ def test_interrupted_run_resumes_to_the_uninterrupted_result(how, cli, url, long
                 written.append(line.split(" ", 1)[1].strip())
         assert len(written) == 3, f"the run ended before 3 images were written: {proc.stderr.read()}"
         proc.send_signal(how)
+        proxy.release()  # the held request may end: the signal has been sent while it was held
         proc.wait(WAIT_S)
     finally:
+        proxy.release()
         if proc.poll() is None:
             proc.kill()
             proc.wait(WAIT_S)
