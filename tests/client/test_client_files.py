@@ -184,7 +184,9 @@ def test_interrupted_run_resumes_to_the_uninterrupted_result(how, cli, url, long
     args = ["extract", photo_dir, "--out", out, "--url", url, "--concurrency", "1", "--max-keypoints", "512", "-v",
             "--no-progress"]  # fmt: skip
     first = [proxy.url if a == url else a for a in args]
-    proc = subprocess.Popen([*cli.command, *map(str, first)], stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    # Ctrl-C as in a terminal, even where the test runner was started with SIGINT ignored (a background job)
+    proc = subprocess.Popen([*cli.command, *map(str, first)], stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
     written = []
     end = time.monotonic() + WAIT_S
     try:
