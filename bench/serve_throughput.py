@@ -7,7 +7,8 @@
 3. the same load with ``--max-batch-size 1`` (batching off); ratio of 2. to 3.;
 4. p50/p95/p99 latency at 1, 4 and 16 concurrent clients (batching on);
 5. response bytes per image: msgpack float32, msgpack float16 descriptors, JSON;
-6. CPU seconds of the server process and of the load generator during 2., per image and in cores.
+6. CPU seconds of the server process and of the load generator during 2., per image and in cores, and the cores
+   the whole machine left idle (idle, I/O wait and steal).
 
     .venv/bin/python bench/serve_throughput.py                     # ALIKE-N of --shared-weights if present
     .venv/bin/python bench/serve_throughput.py --duration 10 --device cuda --data DIR --shared-weights DIR
@@ -104,13 +105,22 @@ def process_cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def machine_idle_seconds() -> float:
+    """Idle + I/O-wait + steal CPU seconds of the whole machine so far, all cores together (Linux ``/proc/stat``):
+    time that no process of this machine ran."""
+    fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    idle, iowait, steal = fields[3], fields[4], fields[7]
+    return (idle + iowait + steal) / os.sysconf("SC_CLK_TCK")
+
+
 @contextlib.contextmanager
 def cpu_seconds(server_pid: int):
-    """CPU seconds of the server process over the block, and the block's wall time."""
+    """CPU seconds of the server process and of the machine left idle over the block, and the block's wall time."""
     out: dict[str, float] = {}
-    server, wall = process_cpu_seconds(server_pid), time.perf_counter()
+    server, idle, wall = process_cpu_seconds(server_pid), machine_idle_seconds(), time.perf_counter()
     yield out
     out["server"] = process_cpu_seconds(server_pid) - server
+    out["idle"] = machine_idle_seconds() - idle
     out["wall"] = time.perf_counter() - wall
 
 
@@ -270,6 +280,7 @@ def main(argv: list[str] | None = None) -> int:
         figures["http_batching_on_cpu"] = {
             "cores_server": cpu_on["server"] / cpu_on["wall"],
             "cores_load_generator": cpu_on["load_generator"] / cpu_on["load_wall"],
+            "cores_idle_machine": cpu_on["idle"] / cpu_on["wall"],
             "ms_per_image_server": cpu_on["server"] / cpu_on["wall"] * cpu_on["load_wall"] / served * 1e3,
             "ms_per_image_load_generator": cpu_on["load_generator"] / served * 1e3,
         }

@@ -10,6 +10,12 @@ clients' (48 closed-loop clients in one Python process, on the same cores as the
 measures what one more client sees meanwhile: ``--probe-rate`` requests per second, sent on a schedule whatever the
 answers (open loop), each timed from its send to its answer.
 
+The first ``--warmup`` seconds are reported apart. The flooding clients all connect and send at once; every one of
+those first requests finds the queue empty when it arrives, reads its whole body and only then finds the places
+taken, so its 503 comes after its upload and the others' (the service takes places once a body is complete, so that
+slow uploads hold none). From then on the early check refuses before the body. The probe starts after the warm-up;
+the access-log figures and the flooding clients' are given for the whole run and for the time after the warm-up.
+
     .venv/bin/python bench/shedding.py
     .venv/bin/python bench/shedding.py --concurrency 64 --duration 10 --max-queue 8 --size 640x480
 
@@ -50,26 +56,31 @@ def percentile(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else float("nan")
 
 
-async def load(url: str, body: bytes, concurrency: int, duration: float) -> list[tuple[int, float, str | None]]:
-    out: list[tuple[int, float, str | None]] = []
-    end = time.monotonic() + duration
+async def load(url: str, body: bytes, concurrency: int, duration: float) -> list[tuple[int, float, str | None, float]]:
+    """(status, seconds, Retry-After, send time since the start) of every request of ``concurrency`` closed-loop
+    clients over ``duration`` seconds."""
+    out: list[tuple[int, float, str | None, float]] = []
+    start = time.monotonic()
+    end = start + duration
     limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
     async with httpx.AsyncClient(base_url=url, limits=limits, timeout=60) as client:
 
         async def worker() -> None:
             while time.monotonic() < end:
-                t = time.perf_counter()
+                t, sent = time.perf_counter(), time.monotonic() - start
                 try:
                     r = await client.post("/extract", content=body, headers={"content-type": "image/jpeg"})
-                    out.append((r.status_code, time.perf_counter() - t, r.headers.get("retry-after")))
+                    out.append((r.status_code, time.perf_counter() - t, r.headers.get("retry-after"), sent))
                 except httpx.HTTPError as err:
-                    out.append((-1, time.perf_counter() - t, type(err).__name__))
+                    out.append((-1, time.perf_counter() - t, type(err).__name__, sent))
 
         await asyncio.gather(*(worker() for _ in range(concurrency)))
     return out
 
 
-async def probe_load(url: str, body: bytes, rate: float, duration: float) -> list[tuple[int, float]]:
+async def probe_load(url: str, body: bytes, rate: float, duration: float, delay: float) -> list[tuple[int, float]]:
+    """(status, seconds) of ``rate`` requests per second for ``duration`` seconds from ``delay`` seconds on."""
+    await asyncio.sleep(delay)
     out: list[tuple[int, float]] = []
     async with httpx.AsyncClient(base_url=url, timeout=60) as client:
 
@@ -90,8 +101,19 @@ async def probe_load(url: str, body: bytes, rate: float, duration: float) -> lis
     return out
 
 
-def probe(url: str, body: bytes, rate: float, duration: float, results: multiprocessing.Queue) -> None:
-    results.put(asyncio.run(probe_load(url, body, rate, duration)))
+def probe(url: str, body: bytes, rate: float, duration: float, delay: float, results: multiprocessing.Queue) -> None:
+    results.put(asyncio.run(probe_load(url, body, rate, duration, delay)))
+
+
+def access_log(log: str) -> list[tuple[float, int, float]]:
+    """(second of the day the line was written, status, milliseconds inside the app) of every ``POST /extract`` line
+    of the service's access log, in order."""
+    out = []
+    pattern = r"^\S+ (\d\d):(\d\d):(\d\d),(\d{3}) .*POST /extract (\d{3}) \S+ ([0-9.]+)ms"
+    for m in re.finditer(pattern, log, re.MULTILINE):
+        h, mi, sec, milli, status, ms = m.groups()
+        out.append((int(h) * 3600 + int(mi) * 60 + int(sec) + int(milli) / 1e3, int(status), float(ms)))
+    return out
 
 
 def main() -> int:
@@ -101,6 +123,7 @@ def main() -> int:
     ap.add_argument("--max-queue", type=int, default=8)
     ap.add_argument("--size", default="640x480")
     ap.add_argument("--probe-rate", type=float, default=40.0, help="requests per second of the probe (0: none)")
+    ap.add_argument("--warmup", type=float, default=1.0, help="seconds reported apart; the probe starts after them")
     ap.add_argument("--ready-timeout", type=float, default=120.0)
     args = ap.parse_args()
     width, height = (int(v) for v in args.size.split("x"))
@@ -109,7 +132,8 @@ def main() -> int:
         url = service.url
         body = jpeg(width, height)
         probe_results: multiprocessing.Queue = multiprocessing.Queue()
-        prober = multiprocessing.Process(target=probe, args=(url, body, args.probe_rate, args.duration, probe_results))
+        probe_args = (url, body, args.probe_rate, args.duration - args.warmup, args.warmup, probe_results)
+        prober = multiprocessing.Process(target=probe, args=probe_args)
         if args.probe_rate > 0:
             prober.start()
         results = asyncio.run(load(url, body, args.concurrency, args.duration))
@@ -117,18 +141,25 @@ def main() -> int:
         if args.probe_rate > 0:
             prober.join(30)
         metrics = httpx.get(url + "/metrics", timeout=5).text
-    server_shed = [float(m.group(1)) for m in re.finditer(r"POST /extract 503 \S+ ([0-9.]+)ms", service.log())]
-    statuses = collections.Counter(s for s, _, _ in results)
-    shed = [t * 1e3 for s, t, _ in results if s == 503]
-    ok = [t * 1e3 for s, t, _ in results if s == 200]
-    retry = collections.Counter(ra for s, _, ra in results if s == 503)
+    lines = access_log(service.log())
+    server_start = lines[0][0] - lines[0][2] / 1e3 if lines else 0.0  # the first answer's arrival: the load's start
+    server_shed = [(at, ms) for at, status, ms in lines if status == 503]
+    server_steady = [ms for at, ms in server_shed if at - server_start >= args.warmup]
+    statuses = collections.Counter(s for s, _, _, _ in results)
+    shed = [t * 1e3 for s, t, _, _ in results if s == 503]
+    shed_steady = [t * 1e3 for s, t, _, sent in results if s == 503 and sent >= args.warmup]
+    ok = [t * 1e3 for s, t, _, _ in results if s == 200]
+    retry = collections.Counter(ra for s, _, ra, _ in results if s == 503)
     print(f"load: {args.concurrency} clients x {args.duration:.0f} s, {width}x{height} JPEG ({len(body)} B), "
           f"max_queue={args.max_queue}, {os.cpu_count()} cores")  # fmt: skip
     print("statuses:", dict(sorted(statuses.items())))
     print(f"503 latency ms: n={len(shed)} p50={percentile(shed, 50):.1f} p99={percentile(shed, 99):.1f} "
-          f"max={max(shed, default=float('nan')):.1f}")  # fmt: skip
-    print(f"503 time inside the app (access log) ms: n={len(server_shed)} p50={percentile(server_shed, 50):.1f} "
-          f"p99={percentile(server_shed, 99):.1f}")  # fmt: skip
+          f"max={max(shed, default=float('nan')):.1f}; after the warm-up n={len(shed_steady)} "
+          f"p50={percentile(shed_steady, 50):.1f} p99={percentile(shed_steady, 99):.1f}")  # fmt: skip
+    inside = [ms for _, ms in server_shed]
+    print(f"503 time inside the app (access log) ms: n={len(inside)} p50={percentile(inside, 50):.1f} "
+          f"p99={percentile(inside, 99):.1f}; after the warm-up n={len(server_steady)} "
+          f"p50={percentile(server_steady, 50):.1f} p99={percentile(server_steady, 99):.1f}")  # fmt: skip
     print(f"200 latency ms: n={len(ok)} p50={percentile(ok, 50):.1f} p99={percentile(ok, 99):.1f}")
     if probed:
         probe_shed = [t * 1e3 for s, t in probed if s == 503]
