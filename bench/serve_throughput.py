@@ -3,7 +3,7 @@
 1. in-process ``GLFeat.extract_batch`` throughput on decoded 640x480 images (the baseline), with
    ``batch_size=max_batch_size`` and with ``batch_size=1``;
 2. HTTP throughput of ``python -m glfeat_service`` (a real uvicorn process on loopback) with 16 concurrent clients
-   sending 640x480 JPEGs, batching on; ratio to 1.;
+   sending 640x480 JPEGs, batching on, each window after ``--warmup`` s of unmeasured load; ratio to 1.;
 3. the same load with ``--max-batch-size 1`` (batching off); ratio of 2. to 3.;
 4. p50/p95/p99 latency at 1, 4 and 16 concurrent clients (batching on);
 5. response bytes per image: msgpack float32, msgpack float16 descriptors, JSON;
@@ -210,6 +210,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--client-processes", type=int, default=4, help="load generator processes sharing the clients")
     ap.add_argument("--duration", type=float, default=30.0, help="seconds per throughput measurement, all rounds")
     ap.add_argument("--rounds", type=int, default=3, help="alternating windows per measurement")
+    ap.add_argument(
+        "--warmup", type=float, default=2.0, help="seconds of unmeasured load on a server before each of its windows"
+    )
     ap.add_argument("--max-requests", type=int, default=5000, help="cap per phase")
     ap.add_argument("--max-keypoints", type=int, default=5000)
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
@@ -258,10 +261,14 @@ def main(argv: list[str] | None = None) -> int:
             par_done, par_s = par_done + donep, par_s + secondsp
             done1, seconds1 = in_process(model, images, 1, window, args.max_requests)
             single_done, single_s = single_done + done1, single_s + seconds1
+            # a server left idle through the other windows answers slower at first; the in-process windows run back
+            # to back and need none
+            loader.load(on_server.url, bodies, args.clients, args.warmup, args.max_requests, query)
             with cpu_seconds(on_server.proc.pid) as cpu:
                 on_runs.append(loader.load(on_server.url, bodies, args.clients, window, args.max_requests, query))
             cpu = {**cpu, "load_generator": on_runs[-1]["cpu_s"], "load_wall": on_runs[-1]["elapsed"]}
             cpu_on = {k: cpu_on.get(k, 0.0) + v for k, v in cpu.items()}
+            loader.load(off_server.url, bodies, args.clients, args.warmup, args.max_requests, query)
             off_runs.append(loader.load(off_server.url, bodies, args.clients, window, args.max_requests, query))
             rate_on = len(on_runs[-1]["latencies"]) / on_runs[-1]["elapsed"]
             rate_off = len(off_runs[-1]["latencies"]) / off_runs[-1]["elapsed"]
