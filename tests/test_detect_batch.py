@@ -79,13 +79,18 @@ def test_batched_extraction_equals_per_image(alike_model, graffiti, precision):
         glfeat.ExtractConfig(precision=precision, max_keypoints=1000, resize=320),
     ]
     prepared = [alike_model.prepare(im, cfg) for im, cfg in zip([*images, images[0]], configs, strict=True)]
+    threads = alike_model.cpu_threads
     try:
+        # one thread count for both calls: some CPUs' float32 convolutions round differently with 1 and 2 threads,
+        # and the chooser of the default "auto" may pick either
+        alike_model.cpu_threads = 1
         alike_model.batched_detection = False
         reference = alike_model.extract_prepared(prepared)
         alike_model.batched_detection = True
         batched = alike_model.extract_prepared(prepared, output_device="cpu")
     finally:
         alike_model.batched_detection = False
+        alike_model.cpu_threads = threads
     for ref, got in zip(reference, batched, strict=True):
         assert len(ref) > 0
         assert torch.equal(ref.keypoints, got.keypoints)
