@@ -448,9 +448,13 @@ def _soft_argmax_offsets(
     return torch.stack([(weight * dx).sum(1), (weight * dy).sum(1)], dim=-1)
 
 
-def map_to_original(keypoints: torch.Tensor, scale: tuple[float, float]) -> torch.Tensor:
-    """Keypoints in resized pixels -> original pixels, pixel centres at integers: ``(kp + 0.5) * s - 0.5``."""
-    if scale == (1.0, 1.0):
-        return keypoints
-    s = keypoints.new_tensor(scale)
-    return (keypoints + 0.5) * s - 0.5
+def map_to_original(keypoints: torch.Tensor, scale: tuple[float, float] | torch.Tensor) -> torch.Tensor:
+    """Keypoints in resized pixels -> original pixels, pixel centres at integers: ``(kp + 0.5) * s - 0.5``.
+
+    ``scale`` is one ``(sx, sy)`` for every keypoint, or an (N, 2) tensor of each keypoint's own (a batch of images
+    resized differently). Keypoints whose scale is (1, 1) are returned as they are (the formula would round them).
+    """
+    if not isinstance(scale, torch.Tensor):
+        return keypoints if scale == (1.0, 1.0) else (keypoints + 0.5) * keypoints.new_tensor(scale) - 0.5
+    unscaled = (scale == 1.0).all(dim=1, keepdim=True)
+    return torch.where(unscaled, keypoints, (keypoints + 0.5) * scale - 0.5)

@@ -384,9 +384,8 @@ class GLFeat(GLFeatNet):
             counts = torch.bincount(image, minlength=len(idx)).tolist()
             batch_index = image if len(idx) == len(items) else torch.tensor(idx, device=image.device)[image]
             desc = inf.describe_batch(self, levels, batch_index, kp, counts)
-            scaled = torch.tensor([items[b].scale != (1.0, 1.0) for b in idx], device=kp.device)
             scale = torch.tensor([items[b].scale for b in idx], device=kp.device, dtype=kp.dtype)
-            kp = torch.where(scaled[image, None], (kp + 0.5) * scale[image] - 0.5, kp)
+            kp = inf.map_to_original(kp, scale[image])
             rows = torch.cat([kp, scores[:, None], desc], dim=1)
             if output_device is not None:
                 rows = rows.to(output_device)
