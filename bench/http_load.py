@@ -1,14 +1,79 @@
 """The HTTP load of the service benches, in one process: ``clients`` threads posting JPEGs back to back to
-``/extract``, each reading its whole response. Imports only httpx, so that a process pool of load generators starts
-quickly."""
+``/extract``, each reading its whole response.
+
+Each client is one keep-alive HTTP/1.1 connection on a plain socket that sends a prepared request and reads the
+response into a reused buffer: about a tenth of the CPU that an HTTP library spends on the 2.6 MB responses, so that
+a load generator sharing the machine with the server takes as little from it as it can. Imports only the standard
+library, so that a process pool of load generators starts quickly."""
 
 from __future__ import annotations
 
 import itertools
+import socket
 import threading
 import time
+from urllib.parse import urlsplit
 
-import httpx
+
+class Connection:
+    """One keep-alive HTTP/1.1 connection to ``url``'s host; :meth:`post` sends a request and reads its whole
+    response (``Content-Length`` framing, as the service answers), opening the connection again after a
+    ``Connection: close``."""
+
+    def __init__(self, url: str, timeout: float = 120.0) -> None:
+        parts = urlsplit(url)
+        self.address = (parts.hostname or "127.0.0.1", parts.port or 80)
+        self.host = parts.netloc
+        self.timeout = timeout
+        self.sock: socket.socket | None = None
+        self.buffer = bytearray(1 << 22)
+        self.pending = b""  # bytes read past the last response's headers
+
+    def _connect(self) -> socket.socket:
+        sock = socket.create_connection(self.address, timeout=self.timeout)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.pending = b""
+        return sock
+
+    def post(self, path: str, body: bytes, content_type: str) -> tuple[int, int]:
+        """POST ``body`` to ``path``; returns (status, response body bytes)."""
+        if self.sock is None:
+            self.sock = self._connect()
+        head = (
+            f"POST {path} HTTP/1.1\r\nHost: {self.host}\r\nContent-Type: {content_type}\r\n"
+            f"Content-Length: {len(body)}\r\n\r\n"
+        ).encode("ascii")
+        self.sock.sendall(head + body)
+        data = self.pending
+        while b"\r\n\r\n" not in data:
+            chunk = self.sock.recv(65536)
+            if not chunk:
+                raise ConnectionError("the server closed the connection before answering")
+            data += chunk
+        header, rest = data.split(b"\r\n\r\n", 1)
+        lines = header.decode("latin-1").split("\r\n")
+        status = int(lines[0].split(" ", 2)[1])
+        fields = {k.strip().lower(): v.strip() for k, v in (line.split(":", 1) for line in lines[1:])}
+        length = int(fields.get("content-length", "0"))
+        if length > len(self.buffer):
+            self.buffer = bytearray(length)
+        view = memoryview(self.buffer)
+        got = min(len(rest), length)
+        view[:got] = rest[:got]
+        self.pending = rest[got:]
+        while got < length:
+            n = self.sock.recv_into(view[got:length])
+            if not n:
+                raise ConnectionError("the server closed the connection in the middle of a response")
+            got += n
+        if fields.get("connection", "").lower() == "close":
+            self.close()
+        return status, length
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
 
 
 def ready(_: int = 0) -> bool:
@@ -25,11 +90,12 @@ def load(
     errors: list[int] = []
     lock = threading.Lock()
     counter = itertools.count()
-    headers = {"content-type": "image/jpeg"}
+    path = "/extract" + query
 
     def client(index: int) -> None:
-        with httpx.Client(base_url=url, timeout=120) as http:
-            http.post("/extract" + query, content=bodies[0], headers=headers)  # the connection open first
+        http = Connection(url)
+        try:
+            http.post(path, bodies[0], "image/jpeg")  # the connection open first
             connected.wait()
             started.wait()
             while time.perf_counter() < stop_at:
@@ -37,13 +103,14 @@ def load(
                 if n >= max_requests:
                     return
                 t = time.perf_counter()
-                r = http.post("/extract" + query, content=bodies[(n + index + offset) % len(bodies)], headers=headers)
-                _ = r.content
+                status, _ = http.post(path, bodies[(n + index + offset) % len(bodies)], "image/jpeg")
                 with lock:
-                    if r.status_code == 200:
+                    if status == 200:
                         latencies.append(time.perf_counter() - t)
                     else:
-                        errors.append(r.status_code)
+                        errors.append(status)
+        finally:
+            http.close()
 
     connected, started = threading.Barrier(clients + 1, timeout=300), threading.Event()
     threads = [threading.Thread(target=client, args=(i,)) for i in range(clients)]

@@ -144,7 +144,7 @@ class LoadGenerator:
     def __init__(self, processes: int) -> None:
         self.processes = processes
         self.pool = ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn"))
-        list(self.pool.map(http_load.ready, range(processes)))  # the processes exist and have imported httpx
+        list(self.pool.map(http_load.ready, range(processes)))  # the processes exist and have imported http_load
 
     def load(self, url: str, bodies: list[bytes], clients: int, duration: float, max_requests: int, query: str = ""):
         """Like :func:`http_load.load`, over all processes: latencies, errors, elapsed (s) and CPU seconds."""
