@@ -7,11 +7,14 @@
   its connection closed. Several ``Content-Length`` headers, a list value and a transfer coding other than
   ``chunked`` are refused too (h11 already refuses most of them; other servers may not).
 * :class:`H11Protocol`: uvicorn's h11 protocol whose answer to a request it cannot parse (bad request line, header
-  or chunk framing) is the documented JSON error body instead of plain text. ``glfeat serve`` runs uvicorn with it.
+  or chunk framing) is the documented JSON error body instead of plain text, and which closes a connection whose
+  client is still sending its body in two steps (:class:`LingeringTransport`). ``glfeat serve`` runs uvicorn with
+  it.
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
 
 import h11
@@ -51,10 +54,72 @@ class FramingMiddleware:
         await self.app(scope, receive, send)
 
 
+#: how long a connection closed in the middle of its request body keeps reading (and dropping) what the client sends
+LINGER_S = 2.0
+
+
+class LingeringTransport:
+    """A connection's transport whose :meth:`close`, while the client is still sending its request body (an answer
+    such as 408 went out before the body was complete), first ends only the server's side: the answer is followed by
+    a FIN, whatever the client sends next is read and dropped, and the socket closes when the client closes its side
+    or after :data:`LINGER_S`. Closing a socket that holds unread bytes makes the kernel send a reset, which can
+    destroy the answer on its way to the client. Everything else is the wrapped transport's."""
+
+    def __init__(self, transport: asyncio.Transport, still_sending) -> None:
+        self._transport = transport
+        self._still_sending = still_sending
+        self._timer: asyncio.TimerHandle | None = None
+
+    def __getattr__(self, name: str):
+        return getattr(self._transport, name)
+
+    @property
+    def lingering(self) -> bool:
+        return self._timer is not None
+
+    def close(self) -> None:
+        transport = self._transport
+        if self._timer is not None or transport.is_closing():
+            return
+        if not self._still_sending() or not transport.can_write_eof():
+            transport.close()
+            return
+        transport.write_eof()  # a FIN once the answer is out
+        transport.resume_reading()  # flow control may have paused it
+        self._timer = asyncio.get_running_loop().call_later(LINGER_S, self.abort_linger)
+
+    def abort_linger(self) -> None:
+        """End the lingering now: the client closed its side, the time is up, or the connection is gone."""
+        if self._timer is not None:
+            self._timer.cancel()
+        self._transport.close()
+
+
 class H11Protocol(_UvicornH11Protocol):
     """uvicorn's h11 protocol, answering unparseable requests with ``{"detail", "status": 400, "request_id": null}``
     (and the server's default headers: ``Server``, ``Date``) instead of a plain-text line. A request whose head was
-    fine but whose body framing breaks (a bad chunk) is already with the app: it is then treated as disconnected."""
+    fine but whose body framing breaks (a bad chunk) is already with the app: it is then treated as disconnected.
+
+    Its transport is a :class:`LingeringTransport`: a connection closed while its client is still sending the request
+    body drops what arrives after the answer until the client closes or :data:`LINGER_S` passes."""
+
+    def connection_made(self, transport) -> None:  # type: ignore[override]
+        super().connection_made(transport)
+        self.transport = LingeringTransport(transport, lambda: self.conn.their_state is h11.SEND_BODY)
+
+    def data_received(self, data: bytes) -> None:
+        if self.transport.lingering:
+            return  # the rest of a body that has been answered already
+        super().data_received(data)
+
+    def eof_received(self) -> None:
+        if self.transport.lingering:
+            self.transport.abort_linger()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if self.transport.lingering:
+            self.transport.abort_linger()
+        super().connection_lost(exc)
 
     def send_400_response(self, msg: str) -> None:
         body = json.dumps({"detail": PARSE_ERROR, "status": 400, "request_id": None}).encode()

@@ -91,3 +91,25 @@ def test_slow_bodies_get_408_and_free_their_slots(server):
             assert r.status_code == 200, r.text
         metrics = http.get("/metrics").text
         assert "glfeat" in metrics
+
+
+def test_a_client_still_sending_after_its_408_reads_it_and_a_clean_close(server):
+    """The server answers a body that is too slow while the client is still sending it; it then reads and drops the
+    client's further bytes instead of closing at once (a close with bytes arriving resets the connection), and
+    closes once the client has closed its side."""
+    port = int(server.rsplit(":", 1)[1])
+    head = b"POST /extract HTTP/1.1\r\nHost: x\r\nContent-Type: image/png\r\nContent-Length: 100000\r\n\r\n\x89PNG"
+    with socket.create_connection(("127.0.0.1", port), timeout=WAIT_S) as s:
+        s.sendall(head)
+        readable, _, _ = select.select([s], [], [], 4 * BODY_TIMEOUT_S + 10)
+        assert readable, "no answer to a body that stopped arriving"
+        for _ in range(10):  # more of the body, after the answer: a client that writes before it reads
+            time.sleep(0.05)
+            s.sendall(b"\x00" * 100)
+        s.shutdown(socket.SHUT_WR)
+        received = b""
+        while chunk := s.recv(65536):
+            received += chunk
+    assert received.startswith(b"HTTP/1.1 408 "), received[:200]
+    body = received.partition(b"\r\n\r\n")[2]
+    assert json.loads(body)["status"] == 408
