@@ -142,7 +142,8 @@ def main() -> int:
             prober.join(30)
         metrics = httpx.get(url + "/metrics", timeout=5).text
     lines = access_log(service.log())
-    server_start = lines[0][0] - lines[0][2] / 1e3 if lines else 0.0  # the first answer's arrival: the load's start
+    # the load's start: the earliest arrival (a line is written when its answer is, its time inside the app before)
+    server_start = min((at - ms / 1e3 for at, _, ms in lines), default=0.0)
     server_shed = [(at, ms) for at, status, ms in lines if status == 503]
     server_steady = [ms for at, ms in server_shed if at - server_start >= args.warmup]
     statuses = collections.Counter(s for s, _, _, _ in results)
