@@ -10,6 +10,10 @@ both with one shared SIMPLE_RADIAL camera (the scenes are one camera each), the 
 images as they are (1024 x 683). Reported: registered images, mean track length, mean reprojection error (px),
 median camera-centre error against the laser-scan ground truth after a similarity (Umeyama) alignment of the
 registered centres (scene units), and the end-to-end wall time (GLFeat: with the server already up and warm).
+Verification and mapping are random (RANSAC samples, the mapper's choices): each pipeline runs them ``--seeds``
+times (seeds 0, 1, ...; GLFeat on its one extraction and matching, SIFT on its one extraction) and the row gives the
+run with the median centre error, every seed's error and the fewest images registered; the wall time is the first
+seed's end-to-end run.
 The "robust" column fits the alignment again without the cameras more than 3x the median error and 5% of the
 scene's camera spread off, and counts them as misplaced (one misregistered image pulls a least-squares alignment
 and so every error). Then the localization of a held-out image (the middle one) against a GLFeat reconstruction of
@@ -107,28 +111,51 @@ def evaluate(rec, gt: dict) -> dict:
     return stats
 
 
-def sift_pipeline(images: Path, work: Path, threads: int) -> tuple[object, float]:
-    """COLMAP's own pipeline with its defaults (SIFT, exhaustive matching with verification, incremental mapping)."""
-    db = work / "database.db"
+def sift_pipeline(images: Path, work: Path, threads: int, seeds: int) -> list[tuple[object, float]]:
+    """COLMAP's own pipeline with its defaults (SIFT, exhaustive matching with verification, incremental mapping),
+    once per seed ``0 .. seeds - 1`` of the verification's RANSAC and of the mapping, on one extraction: ``(model,
+    wall s)`` per seed, the wall of each being the extraction's plus its own matching and mapping."""
     start = time.perf_counter()
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "SIMPLE_RADIAL"
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = threads
+    extracted = work / "extracted.db"
     pycolmap.extract_features(
-        db, images, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+        extracted, images, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
         extraction_options=extraction, device=pycolmap.Device.cpu,
     )  # fmt: skip
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = threads
-    pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
-    opts = pycolmap.IncrementalPipelineOptions()
-    opts.num_threads = threads
-    opts.random_seed = 0
-    models = pycolmap.incremental_mapping(db, images, work / "sparse", opts)
-    wall = time.perf_counter() - start
-    rec = max(models.values(), key=lambda r: r.num_reg_images()) if models else None
-    return rec, wall
+    extract_s = time.perf_counter() - start
+    runs = []
+    for seed in range(seeds):
+        start = time.perf_counter()
+        db = work / f"seed{seed}" / "database.db"
+        db.parent.mkdir(parents=True)
+        shutil.copy(extracted, db)
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = threads
+        verification = pycolmap.TwoViewGeometryOptions()
+        verification.ransac.random_seed = seed
+        pycolmap.match_exhaustive(db, matching_options=matching, verification_options=verification,
+                                  device=pycolmap.Device.cpu)  # fmt: skip
+        rec = sfm.reconstruct(db, images, db.parent / "sparse", num_threads=threads, seed=seed)
+        runs.append((rec, extract_s + time.perf_counter() - start))
+    return runs
+
+
+def over_seeds(evaluations: list[dict], wall_s: float) -> dict:
+    """One pipeline's figures over its seeds: those of the seed with the median centre error (the lower middle one
+    for an even count), every seed's centre error and registered count, the fewest registered, and ``wall_s``."""
+    errors = [e.get("median_centre_error", np.inf) for e in evaluations]
+    middle = int(np.argsort(errors, kind="stable")[(len(errors) - 1) // 2])
+    return {
+        **evaluations[middle],
+        "median_seed": middle,
+        "centre_error_by_seed": errors,
+        "registered_by_seed": [e["registered"] for e in evaluations],
+        "registered": min(e["registered"] for e in evaluations),
+        "wall_s": wall_s,
+    }
 
 
 def rotation_error_deg(cam_from_world, align_rot: np.ndarray, gt_r: np.ndarray) -> float:
@@ -147,6 +174,8 @@ def main(argv=None) -> int:
     parser.add_argument("--max-keypoints", type=int, help="per image (default: the client's, i.e. the server's)")
     parser.add_argument("--resize", type=int, help="network long edge (default: the images as they are)")
     parser.add_argument("--ratio", type=float, default=sfm.SFM_RATIO, help="ratio test of the GLFeat matcher")
+    parser.add_argument("--min-similarity", type=float, help="GLFeat matches below it are dropped")
+    parser.add_argument("--seeds", type=int, default=3, help="runs of verification and mapping per pipeline")
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="COLMAP threads")
     parser.add_argument("--server-threads", type=int, help="torch threads of the local server (default: its own)")
     parser.add_argument("--matcher", choices=("service", "local"), help="GLFeat's matcher (default: run_sfm's)")
@@ -162,7 +191,7 @@ def main(argv=None) -> int:
     work = args.work or Path(tempfile.mkdtemp(prefix="glfeat-bench-sfm-"))
     work.mkdir(parents=True, exist_ok=True)
     options = ExtractOptions(max_keypoints=args.max_keypoints, resize=args.resize)
-    match_options = MatchOptions(ratio=args.ratio)
+    match_options = MatchOptions(ratio=args.ratio, min_similarity=args.min_similarity)
 
     with contextlib.ExitStack() as stack:
         urls = args.url
@@ -174,8 +203,14 @@ def main(argv=None) -> int:
         header = {
             "weights": info["model"]["weights"],
             "device": info["device"],
-            "options": {"max_keypoints": args.max_keypoints, "resize": args.resize, "ratio": args.ratio},
+            "options": {
+                "max_keypoints": args.max_keypoints,
+                "resize": args.resize,
+                "ratio": args.ratio,
+                "min_similarity": args.min_similarity,
+            },
             "threads": args.threads,
+            "seeds": args.seeds,
             "pycolmap": pycolmap.__version__,
         }
         print(json.dumps(header))
@@ -186,17 +221,23 @@ def main(argv=None) -> int:
             out = work / scene.name
             shutil.rmtree(out, ignore_errors=True)
             matcher = {"matcher": args.matcher} if args.matcher else {}
-            g = sfm.run_sfm(
-                client, images, out / "glfeat", options=options, match_options=match_options, camera_mode="single",
-                num_threads=args.threads, progress=False, **matcher,
-            )  # fmt: skip
+            glfeat_runs = []
+            for seed in range(args.seeds):  # the later seeds reuse the first one's features and matches
+                glfeat_runs.append(sfm.run_sfm(
+                    client, images, out / "glfeat", options=options, match_options=match_options,
+                    camera_mode="single", num_threads=args.threads, progress=False, seed=seed, **matcher,
+                ))  # fmt: skip
             (out / "sift").mkdir(parents=True)
-            sift_rec, sift_wall = sift_pipeline(images, out / "sift", args.threads)
+            sift_runs = sift_pipeline(images, out / "sift", args.threads, args.seeds)
+            first = glfeat_runs[0].timings
             row = {
                 "scene": scene.name,
                 "images": len(gt),
-                "glfeat": {**evaluate(g.reconstruction, gt), "wall_s": g.timings["total"], "steps_s": g.timings},
-                "sift": {**evaluate(sift_rec, gt), "wall_s": sift_wall},
+                "glfeat": {
+                    **over_seeds([evaluate(g.reconstruction, gt) for g in glfeat_runs], first["total"]),
+                    "steps_s": first,
+                },
+                "sift": over_seeds([evaluate(rec, gt) for rec, _ in sift_runs], sift_runs[0][1]),
             }
             if args.localize:
                 row["localization"] = localize_held_out(client, scene, gt, out / "held_out", options, match_options,
@@ -239,8 +280,8 @@ def print_table(header: dict, rows: list[dict]) -> None:
     print(f"\nweights {header['weights']} on {header['device']}, {header['options']}, {header['threads']} threads, "
           f"pycolmap {header['pycolmap']}\n")  # fmt: skip
     print("| scene | method | registered | mean track length | mean reproj. error (px) | median centre error | "
-          "robust: median / misplaced | wall (s) | ok |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|")
+          "by seed | robust: median / misplaced | wall (s) | ok |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         for method in ("glfeat", "sift"):
             m = r[method]
@@ -250,6 +291,7 @@ def print_table(header: dict, rows: list[dict]) -> None:
                 f"{m['registered']}/{r['images']} | {m.get('mean_track_length', float('nan')):.2f} | "
                 f"{m.get('mean_reprojection_error', float('nan')):.3f} | "
                 f"{'-' if err is None else f'{err:.4f}'} | "
+                f"{' '.join(f'{e:.4f}' for e in m.get('centre_error_by_seed', []))} | "
                 f"{m.get('median_centre_error_robust', float('nan')):.4f} / {len(m.get('misplaced', []))} | "
                 f"{m['wall_s']:.1f} | "
                 f"{('yes' if r['ok'] else 'NO') if method == 'glfeat' else ''} |"

@@ -194,15 +194,18 @@ def import_matches(
     return len(done)
 
 
-def verify_matches(database: str | os.PathLike, max_error: float = 4.0, min_inliers: int = 15, num_threads: int = -1):
-    """COLMAP's geometric verification of every matched pair (E/F/H models, RANSAC ``max_error`` in pixels)."""
+def verify_matches(
+    database: str | os.PathLike, max_error: float = 4.0, min_inliers: int = 15, num_threads: int = -1, seed: int = 0
+):
+    """COLMAP's geometric verification of every matched pair (E/F/H models, RANSAC ``max_error`` in pixels, RANSAC
+    seeded with ``seed``)."""
     pycolmap = _pycolmap()
     tvg = pycolmap.TwoViewGeometryOptions()
     tvg.ransac.max_error = float(max_error)
     tvg.min_num_inliers = int(min_inliers)
     verifier = pycolmap.GeometricVerifierOptions()
     verifier.num_threads = num_threads
-    tvg.ransac.random_seed = 0
+    tvg.ransac.random_seed = int(seed)
     pycolmap.geometric_verification(str(database), verifier_options=verifier, two_view_geometry_options=tvg)
 
 
@@ -399,6 +402,7 @@ def run_sfm(
     num_threads: int = -1,
     concurrency: int | None = None,
     progress: bool = True,
+    seed: int = 0,
 ) -> SfMResult:
     """Images -> COLMAP model, with features from the service.
 
@@ -418,6 +422,7 @@ def run_sfm(
         num_threads: COLMAP's threads (-1: all cores).
         concurrency: requests in flight (default from the servers' ``/info``).
         progress: progress bars.
+        seed: the random seed of the verification's RANSAC and of the mapping (the same seed, the same model).
     """
     if matcher not in ("service", "local"):
         raise ValueError(f"matcher must be 'service' or 'local', got {matcher!r}")
@@ -463,11 +468,11 @@ def run_sfm(
     timings["database"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    verify_matches(db, max_error=verify_max_error, num_threads=num_threads)
+    verify_matches(db, max_error=verify_max_error, num_threads=num_threads, seed=seed)
     timings["verify"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    rec = reconstruct(db, images, out / "sparse" / "0", num_threads=num_threads, options=mapper_options)
+    rec = reconstruct(db, images, out / "sparse" / "0", num_threads=num_threads, seed=seed, options=mapper_options)
     timings["map"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - start
     return SfMResult(rec, usable, out, timings, dict(report.failed))

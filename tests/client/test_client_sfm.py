@@ -73,6 +73,13 @@ def test_localize_a_held_out_image(cli, url, scene, tmp_path):
             num_threads=1, progress=False,
         )  # fmt: skip
         assert result.registered == names
+        # the same seed on the same features and matches (reused from `out`): the same model
+        again = sfm.run_sfm(
+            client, folder / "images", out, names=names, options=OPTIONS, camera_mode="single",
+            num_threads=1, progress=False, seed=0,
+        )  # fmt: skip
+        first, second = sfm.model_centres(result.reconstruction), sfm.model_centres(again.reconstruction)
+        assert first.keys() == second.keys() and all(np.array_equal(first[n], second[n]) for n in first)
         loc = sfm.localize(folder / "images" / HELD_OUT, result.reconstruction, result.features, client=client)
     assert loc.success and loc.num_inliers > 100 and loc.references == names
     assert hloc.read_options(result.features) == OPTIONS  # the query was extracted as the references were
