@@ -5,8 +5,10 @@ For each scene (``posed/strecha/<scene>``):
 * **GLFeat**: ``glfeat_client.sfm.run_sfm`` — images -> service ``/extract`` -> features.h5 -> exhaustive pairs ->
   service ``/match`` -> COLMAP database -> pycolmap geometric verification -> incremental mapping;
 * **SIFT**: ``pycolmap.extract_features`` + ``pycolmap.match_exhaustive`` + ``pycolmap.incremental_mapping``;
+* **SIFT + principal point**: the SIFT models after ``glfeat_client.sfm.refine_principal_points``, the final
+  bundle adjustment GLFeat's pipeline ends with (COLMAP's own keeps the principal point at the image centre);
 
-both with one shared SIMPLE_RADIAL camera (the scenes are one camera each), the same COLMAP thread count and the
+all with one shared SIMPLE_RADIAL camera (the scenes are one camera each), the same COLMAP thread count and the
 images as they are (1024 x 683). Reported: registered images, mean track length, mean reprojection error (px),
 median camera-centre error against the laser-scan ground truth after a similarity (Umeyama) alignment of the
 registered centres (scene units), and the end-to-end wall time (GLFeat: with the server already up and warm).
@@ -24,8 +26,8 @@ the others: centre error after the robust alignment of the references, rotation 
     .venv/bin/python bench/sfm.py --weights /path/to/checkpoint.pth --max-keypoints 8192
 
 The ``ok`` column: GLFeat registers every image, as SIFT does, with a median centre error at most ``CRITERION``
-times SIFT's; the exit status is 1 when a scene is not ``ok``. Scenes come from ``--root``, default
-``posed/strecha`` of ``--data``; the ALIKE-N fallback from ``--shared-weights``.
+times that of COLMAP's own SIFT pipeline; the exit status is 1 when a scene is not ``ok``. Scenes come from
+``--root``, default ``posed/strecha`` of ``--data``; the ALIKE-N fallback from ``--shared-weights``.
 """
 
 from __future__ import annotations
@@ -55,6 +57,11 @@ from glfeat.evaluation.pose import find_scenes, load_scene  # noqa: E402
 from glfeat_client import ExtractOptions, GLFeatClient, MatchOptions, sfm  # noqa: E402
 
 CRITERION = 1.2
+METHODS = {
+    "glfeat": "GLFeat (service)",
+    "sift": "COLMAP SIFT",
+    "sift_refined": "COLMAP SIFT + principal point",
+}
 
 
 # ------------------------------------------------------------------------------------------------------ server
@@ -138,7 +145,8 @@ def sift_pipeline(images: Path, work: Path, threads: int, seeds: int) -> list[tu
         verification.ransac.random_seed = seed
         pycolmap.match_exhaustive(db, matching_options=matching, verification_options=verification,
                                   device=pycolmap.Device.cpu)  # fmt: skip
-        rec = sfm.reconstruct(db, images, db.parent / "sparse", num_threads=threads, seed=seed)
+        rec = sfm.reconstruct(db, images, db.parent / "sparse", num_threads=threads, seed=seed,
+                              refine_principal_point=False)  # fmt: skip
         runs.append((rec, extract_s + time.perf_counter() - start))
     return runs
 
@@ -238,6 +246,10 @@ def main(argv=None) -> int:
                     "steps_s": first,
                 },
                 "sift": over_seeds([evaluate(rec, gt) for rec, _ in sift_runs], sift_runs[0][1]),
+                "sift_refined": over_seeds(
+                    [evaluate(sfm.refine_principal_points(rec) if rec else None, gt) for rec, _ in sift_runs],
+                    sift_runs[0][1],
+                ),
             }
             if args.localize:
                 row["localization"] = localize_held_out(client, scene, gt, out / "held_out", options, match_options,
@@ -283,11 +295,11 @@ def print_table(header: dict, rows: list[dict]) -> None:
           "by seed | robust: median / misplaced | wall (s) | ok |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        for method in ("glfeat", "sift"):
+        for method in ("glfeat", "sift", "sift_refined"):
             m = r[method]
             err = m.get("median_centre_error")
             print(
-                f"| {r['scene']} | {'GLFeat (service)' if method == 'glfeat' else 'COLMAP SIFT'} | "
+                f"| {r['scene']} | {METHODS[method]} | "
                 f"{m['registered']}/{r['images']} | {m.get('mean_track_length', float('nan')):.2f} | "
                 f"{m.get('mean_reprojection_error', float('nan')):.3f} | "
                 f"{'-' if err is None else f'{err:.4f}'} | "

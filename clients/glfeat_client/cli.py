@@ -158,6 +158,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-model", default="SIMPLE_RADIAL", help="COLMAP camera model")
     p.add_argument("--camera-params", help="comma-separated known parameters of that model (all images)")
     p.add_argument("--camera-mode", choices=("auto", "single", "per_image"), default="auto")
+    p.add_argument(
+        "--no-refine-principal-point",
+        dest="refine_principal_point",
+        action="store_false",
+        help="keep the principal points at the image centres (default: a final bundle adjustment refines those of "
+        "cameras shared by enough registered images)",
+    )
     p.add_argument("--threads", type=int, default=-1, help="COLMAP threads (-1: all cores)")
     p.add_argument(
         "--plot-dir",
@@ -284,7 +291,7 @@ def _cmd_sfm(args) -> int:
             options=_from_args(ExtractOptions, args), match_options=_from_args(MatchOptions, args),
             pairs=args.pairs, matcher=args.matcher, camera_model=args.camera_model, camera_params=params,
             camera_mode=args.camera_mode, num_threads=args.threads, concurrency=args.concurrency,
-            progress=args.progress,
+            progress=args.progress, refine_principal_point=args.refine_principal_point,
         )  # fmt: skip
     stats = result.stats()
     print(json.dumps({"model": str(result.model), **stats, "timings_s": result.timings, "failed": result.failed}))

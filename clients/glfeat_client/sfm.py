@@ -40,6 +40,12 @@ DEFAULT_FOCAL_FACTOR = 1.2
 #: Lowe's ratio (both directions) of the matcher when the caller sets none: mutual nearest neighbours alone let
 #: matches on repeated structure through, which can register an image in the wrong place. ``ratio=1.0`` disables it.
 SFM_RATIO = 0.95
+#: The fewest registered images each camera of a model needs before the final bundle adjustment refines its
+#: principal point (fewer views leave it poorly constrained).
+PRINCIPAL_POINT_MIN_IMAGES = 8
+#: How far a refined principal point may move from the image centre, as a fraction of the image's width (x) and
+#: height (y); a refinement that moves one farther is not kept.
+PRINCIPAL_POINT_MAX_SHIFT = 0.05
 
 
 def _pycolmap():
@@ -217,11 +223,14 @@ def reconstruct(
     num_threads: int = -1,
     seed: int | None = 0,
     options: dict | None = None,
+    refine_principal_point: bool = True,
 ):
     """COLMAP's incremental mapping; the largest model is written to ``output`` (``cameras.bin``, ...).
 
     Args:
         options: overrides of ``pycolmap.IncrementalPipelineOptions`` fields (e.g. ``{"min_num_matches": 30}``).
+        refine_principal_point: end with :func:`refine_principal_points` (it changes the model only where the
+            cameras are shared by enough images and the refined principal points are plausible).
 
     Returns:
         The largest ``pycolmap.Reconstruction``, or None when nothing could be reconstructed.
@@ -245,6 +254,8 @@ def reconstruct(
         shutil.rmtree(work, ignore_errors=True)
         return None
     best = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+    if refine_principal_point:
+        best = refine_principal_points(best)
     if output.exists():
         shutil.rmtree(output)
     output.mkdir(parents=True)
@@ -254,6 +265,49 @@ def reconstruct(
 
 
 # ------------------------------------------------------------------------------------------------ statistics
+def refine_principal_points(
+    reconstruction,
+    min_images: int = PRINCIPAL_POINT_MIN_IMAGES,
+    max_shift: float = PRINCIPAL_POINT_MAX_SHIFT,
+):
+    """A final global bundle adjustment that also refines the cameras' principal points.
+
+    COLMAP's mapper keeps each principal point at the image centre, where few lenses have it: a few pixels off
+    bends the whole model. A camera shared by many registered images constrains its principal point, so this runs
+    only when every camera of the model has at least ``min_images`` of them. The refined model is kept when every
+    principal point stays within ``max_shift`` of the image's width and height from the centre and the mean
+    reprojection error does not grow; otherwise the model is returned as it was.
+
+    Returns:
+        The refined copy of ``reconstruction``, or ``reconstruction`` itself.
+    """
+    pycolmap = _pycolmap()
+    views: dict[int, int] = {}
+    for image_id in reconstruction.reg_image_ids():
+        camera_id = reconstruction.images[image_id].camera_id
+        views[camera_id] = views.get(camera_id, 0) + 1
+    if not views or min(views.values()) < min_images:
+        return reconstruction
+    refined = pycolmap.Reconstruction(reconstruction)
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_principal_point = True
+    options.print_summary = False
+    pycolmap.bundle_adjustment(refined, options)
+    for camera_id in views:
+        cam = refined.cameras[camera_id]
+        dx, dy = cam.principal_point_x - cam.width / 2, cam.principal_point_y - cam.height / 2
+        if not (abs(dx) <= max_shift * cam.width and abs(dy) <= max_shift * cam.height):
+            log.warning("camera %d: refined principal point (%.1f, %.1f) is too far off centre; not kept",
+                        camera_id, cam.principal_point_x, cam.principal_point_y)  # fmt: skip
+            return reconstruction
+    refined.update_point_3d_errors()
+    unrefined = pycolmap.Reconstruction(reconstruction)  # the errors stored with the points may be stale
+    unrefined.update_point_3d_errors()
+    if not refined.compute_mean_reprojection_error() <= unrefined.compute_mean_reprojection_error():
+        return reconstruction
+    return refined
+
+
 def model_stats(reconstruction) -> dict[str, float]:
     """Registered images, 3D points, mean track length and mean reprojection error (pixels) of a model."""
     return {
@@ -403,6 +457,7 @@ def run_sfm(
     concurrency: int | None = None,
     progress: bool = True,
     seed: int = 0,
+    refine_principal_point: bool = True,
 ) -> SfMResult:
     """Images -> COLMAP model, with features from the service.
 
@@ -423,6 +478,8 @@ def run_sfm(
         concurrency: requests in flight (default from the servers' ``/info``).
         progress: progress bars.
         seed: the random seed of the verification's RANSAC and of the mapping (the same seed, the same model).
+        refine_principal_point: end with :func:`refine_principal_points` (cameras shared by at least
+            :data:`PRINCIPAL_POINT_MIN_IMAGES` registered images).
     """
     if matcher not in ("service", "local"):
         raise ValueError(f"matcher must be 'service' or 'local', got {matcher!r}")
@@ -472,7 +529,10 @@ def run_sfm(
     timings["verify"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    rec = reconstruct(db, images, out / "sparse" / "0", num_threads=num_threads, seed=seed, options=mapper_options)
+    rec = reconstruct(
+        db, images, out / "sparse" / "0", num_threads=num_threads, seed=seed, options=mapper_options,
+        refine_principal_point=refine_principal_point,
+    )  # fmt: skip
     timings["map"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - start
     return SfMResult(rec, usable, out, timings, dict(report.failed))

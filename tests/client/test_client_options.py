@@ -34,3 +34,10 @@ def test_the_cli_takes_scales_as_a_flag():
     args = parser.parse_args(["extract", "images", "--out", "f.h5", "--scales", "1,0.7071,0.5"])
     assert args.scales == (1.0, 0.7071, 0.5)
     assert parse_scales(",".join(str(s) for s in args.scales)) == args.scales
+
+
+def test_sfm_refines_principal_points_unless_told_not_to():
+    parser = build_parser()
+    assert parser.parse_args(["sfm", "images", "--out", "sfm"]).refine_principal_point is True
+    args = parser.parse_args(["sfm", "images", "--out", "sfm", "--no-refine-principal-point"])
+    assert args.refine_principal_point is False

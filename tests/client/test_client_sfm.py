@@ -45,6 +45,7 @@ def test_sfm_cli_registers_every_image_of_a_real_scene(cli, url, scene, tmp_path
     assert rec.compute_mean_track_length() > 3 and rec.compute_mean_reprojection_error() < 1.5
     errors, _ = sfm.centre_errors(sfm.model_centres(rec), {n: c.C for n, c in cams.items()})
     assert len(errors) == 8 and np.median(list(errors.values())) < 0.005 * diameter
+    assert_principal_point_refined(rec, cams["0000.jpg"])
 
     # the database holds the h5 keypoints with COLMAP's +0.5 and the raw matches of every pair
     with pycolmap.Database.open(str(out / "database.db")) as db:
@@ -61,6 +62,23 @@ def test_sfm_cli_registers_every_image_of_a_real_scene(cli, url, scene, tmp_path
     plain, _ = hloc.mutual_nn(f0.descriptors, f1.descriptors)
     np.testing.assert_array_equal(got, want)
     assert len(want) < len(plain)
+
+
+def assert_principal_point_refined(rec, truth) -> None:
+    """The model's one camera (8 registered images) has a refined principal point, nearer the ground truth's (about
+    6 px off the centre) than the centre; a refinement that needs more images or one moving it less is not made."""
+    (cam,) = rec.cameras.values()
+    centre = np.array([cam.width / 2, cam.height / 2])
+    true_pp = truth.K[:2, 2] + 0.5  # COLMAP's pixel centres are at +0.5
+    got = np.array([cam.principal_point_x, cam.principal_point_y])
+    assert np.linalg.norm(got - true_pp) < np.linalg.norm(centre - true_pp) - 2.0, (got, true_pp)
+    unrefined = pycolmap.Reconstruction(rec)
+    unrefined.cameras[cam.camera_id].principal_point_x, unrefined.cameras[cam.camera_id].principal_point_y = centre
+    assert sfm.refine_principal_points(unrefined, min_images=9) is unrefined
+    assert sfm.refine_principal_points(unrefined, max_shift=1e-4) is unrefined
+    refined = sfm.refine_principal_points(unrefined)
+    assert refined is not unrefined and unrefined.cameras[cam.camera_id].principal_point_x == centre[0]
+    np.testing.assert_allclose(refined.cameras[cam.camera_id].principal_point_x, got[0], atol=1.0)
 
 
 def test_localize_a_held_out_image(cli, url, scene, tmp_path):
@@ -80,6 +98,9 @@ def test_localize_a_held_out_image(cli, url, scene, tmp_path):
         )  # fmt: skip
         first, second = sfm.model_centres(result.reconstruction), sfm.model_centres(again.reconstruction)
         assert first.keys() == second.keys() and all(np.array_equal(first[n], second[n]) for n in first)
+        # 7 registered images: fewer than refine_principal_points needs, the principal point stays at the centre
+        (cam,) = result.reconstruction.cameras.values()
+        assert (cam.principal_point_x, cam.principal_point_y) == (cam.width / 2, cam.height / 2)
         loc = sfm.localize(folder / "images" / HELD_OUT, result.reconstruction, result.features, client=client)
     assert loc.success and loc.num_inliers > 100 and loc.references == names
     assert hloc.read_options(result.features) == OPTIONS  # the query was extracted as the references were
