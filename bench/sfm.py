@@ -190,6 +190,12 @@ def main(argv=None) -> int:
     parser.add_argument("--work", type=Path, help="keep the outputs here (default: a temporary folder)")
     parser.add_argument("--json", type=Path, help="write the results here")
     parser.add_argument("--no-localize", dest="localize", action="store_false")
+    parser.add_argument(
+        "--no-refine-principal-point",
+        dest="refine_principal_point",
+        action="store_false",
+        help="GLFeat's pipeline without its final bundle adjustment of the principal point",
+    )
     add_path_flags(parser)
     args = parser.parse_args(argv)
     pycolmap.logging.minloglevel = pycolmap.logging.WARNING
@@ -219,6 +225,7 @@ def main(argv=None) -> int:
             },
             "threads": args.threads,
             "seeds": args.seeds,
+            "refine_principal_point": args.refine_principal_point,
             "pycolmap": pycolmap.__version__,
         }
         print(json.dumps(header))
@@ -233,7 +240,8 @@ def main(argv=None) -> int:
             for seed in range(args.seeds):  # the later seeds reuse the first one's features and matches
                 glfeat_runs.append(sfm.run_sfm(
                     client, images, out / "glfeat", options=options, match_options=match_options,
-                    camera_mode="single", num_threads=args.threads, progress=False, seed=seed, **matcher,
+                    camera_mode="single", num_threads=args.threads, progress=False, seed=seed,
+                    refine_principal_point=args.refine_principal_point, **matcher,
                 ))  # fmt: skip
             (out / "sift").mkdir(parents=True)
             sift_runs = sift_pipeline(images, out / "sift", args.threads, args.seeds)
