@@ -179,7 +179,7 @@ def main(argv=None) -> int:
     parser.add_argument("--scenes", nargs="*", help="scene names (default: all)")
     parser.add_argument("--url", action="append", help="use these servers instead of starting one")
     parser.add_argument("--weights", help="weights of the local server (default: shipped, else ALIKE-N)")
-    parser.add_argument("--max-keypoints", type=int, help="per image (default: the client's, i.e. the server's)")
+    parser.add_argument("--max-keypoints", type=int, help="per image (default: run_sfm's SFM_MAX_KEYPOINTS)")
     parser.add_argument("--resize", type=int, help="network long edge (default: the images as they are)")
     parser.add_argument("--ratio", type=float, default=sfm.SFM_RATIO, help="ratio test of the GLFeat matcher")
     parser.add_argument("--min-similarity", type=float, help="GLFeat matches below it are dropped")

@@ -40,6 +40,10 @@ DEFAULT_FOCAL_FACTOR = 1.2
 #: Lowe's ratio (both directions) of the matcher when the caller sets none: mutual nearest neighbours alone let
 #: matches on repeated structure through, which can register an image in the wrong place. ``ratio=1.0`` disables it.
 SFM_RATIO = 0.95
+#: Keypoints per image when the caller sets neither ``max_keypoints`` nor a preset: every pair is matched, at a cost
+#: that grows with the square of the count, and 4096 keep the cameras as close to the truth as 5000 on the Strecha
+#: scenes (docs/benchmarks.md).
+SFM_MAX_KEYPOINTS = 4096
 #: The fewest registered images each camera of a model needs before the final bundle adjustment refines its
 #: principal point (fewer views leave it poorly constrained).
 PRINCIPAL_POINT_MIN_IMAGES = 8
@@ -433,6 +437,13 @@ def make_pairs(names: Sequence[str], pairs="exhaustive") -> list[tuple[str, str]
     return hloc.pairs_from_list(pairs, names)
 
 
+def _sfm_extract_options(options: ExtractOptions | None) -> ExtractOptions:
+    options = options or ExtractOptions()
+    if options.max_keypoints is not None or options.preset is not None:
+        return options
+    return options.replace(max_keypoints=SFM_MAX_KEYPOINTS)
+
+
 def _sfm_match_options(options: MatchOptions | None) -> MatchOptions:
     options = options or MatchOptions()
     return options if options.ratio is not None else options.replace(ratio=SFM_RATIO)
@@ -465,7 +476,8 @@ def run_sfm(
         client: a :class:`~glfeat_client.GLFeatClient`.
         images: the image folder (names are paths relative to it).
         out: the output folder (see :class:`SfMResult`); features and matches already there are reused.
-        options: extraction options (e.g. ``max_keypoints``, ``resize``).
+        options: extraction options (e.g. ``max_keypoints``, ``resize``); without ``max_keypoints`` or a preset,
+            :data:`SFM_MAX_KEYPOINTS`.
         match_options: ratio / min_similarity of the matcher (COLMAP verifies the geometry); the ratio defaults to
             :data:`SFM_RATIO`.
         names: a subset of the images (default: all under ``images``).
@@ -483,7 +495,7 @@ def run_sfm(
     """
     if matcher not in ("service", "local"):
         raise ValueError(f"matcher must be 'service' or 'local', got {matcher!r}")
-    options = options or ExtractOptions()
+    options = _sfm_extract_options(options)
     match_options = _sfm_match_options(match_options)
     images, out = Path(images), Path(out)
     out.mkdir(parents=True, exist_ok=True)

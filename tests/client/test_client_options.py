@@ -41,3 +41,14 @@ def test_sfm_refines_principal_points_unless_told_not_to():
     assert parser.parse_args(["sfm", "images", "--out", "sfm"]).refine_principal_point is True
     args = parser.parse_args(["sfm", "images", "--out", "sfm", "--no-refine-principal-point"])
     assert args.refine_principal_point is False
+
+
+def test_sfm_extracts_its_own_keypoint_count_unless_told():
+    from glfeat_client import sfm
+
+    assert sfm._sfm_extract_options(None).max_keypoints == sfm.SFM_MAX_KEYPOINTS
+    assert sfm._sfm_extract_options(ExtractOptions(resize=640)) == ExtractOptions(
+        resize=640, max_keypoints=sfm.SFM_MAX_KEYPOINTS
+    )
+    assert sfm._sfm_extract_options(ExtractOptions(max_keypoints=2048)).max_keypoints == 2048
+    assert sfm._sfm_extract_options(ExtractOptions(preset="glfeat-n2048")) == ExtractOptions(preset="glfeat-n2048")
