@@ -21,6 +21,7 @@ import logging
 import os
 import shutil
 import time
+from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -286,13 +287,12 @@ def refine_principal_points(
         The refined copy of ``reconstruction``, or ``reconstruction`` itself.
     """
     pycolmap = _pycolmap()
-    views: dict[int, int] = {}
-    for image_id in reconstruction.reg_image_ids():
-        camera_id = reconstruction.images[image_id].camera_id
-        views[camera_id] = views.get(camera_id, 0) + 1
+    views = Counter(reconstruction.images[i].camera_id for i in reconstruction.reg_image_ids())
     if not views or min(views.values()) < min_images:
         return reconstruction
     refined = pycolmap.Reconstruction(reconstruction)
+    refined.update_point_3d_errors()  # the errors stored with the points may be stale
+    before = refined.compute_mean_reprojection_error()
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_principal_point = True
     options.print_summary = False
@@ -305,9 +305,7 @@ def refine_principal_points(
                         camera_id, cam.principal_point_x, cam.principal_point_y)  # fmt: skip
             return reconstruction
     refined.update_point_3d_errors()
-    unrefined = pycolmap.Reconstruction(reconstruction)  # the errors stored with the points may be stale
-    unrefined.update_point_3d_errors()
-    if not refined.compute_mean_reprojection_error() <= unrefined.compute_mean_reprojection_error():
+    if not refined.compute_mean_reprojection_error() <= before:
         return reconstruction
     return refined
 
