@@ -6,7 +6,8 @@ place), decodes and pre-processes them in the worker pool, and :meth:`Batcher.su
 awaiting its future until the request deadline (504 after). The inference thread blocks for the first job, then waits
 at most ``max_delay`` for more, up to ``max_batch_size`` jobs and ``max_batch_pixels``; it groups the gathered jobs by
 ``key`` (jobs of one key can share a network call), runs each group and resolves every job's future with its own
-result.
+result; when ``run_batch`` yields its results one by one (on CPU every network call is one image), each job is
+answered as soon as its result exists instead of after the group's last.
 
 Deadlines (work nobody waits for must not run, a running network call cannot be interrupted):
 
@@ -82,7 +83,8 @@ class Done:
     Attributes:
         value: what ``run_batch`` returned for this payload.
         queue_s: seconds from :meth:`Batcher.submit` to the start of its network call.
-        inference_s: seconds of the network call (shared by the group).
+        inference_s: seconds from the start of its group's run to its result (the whole group's when ``run_batch``
+            returns a list).
         batch_size: number of jobs in that call.
     """
 
@@ -466,35 +468,57 @@ class Batcher:
                 self._run_group(live)
 
     def _run_group(self, jobs: list[_Job]) -> None:
+        """Run one group. ``run_batch`` may return an iterator (one result per payload, in order): then each job is
+        answered as soon as its own result exists, the last one after the group's metrics."""
         start = time.monotonic()
         with self._calls_lock:
             self.network_calls += 1
+        waits = [start - j.enqueued for j in jobs]
+        answered = 0
         try:
-            results = list(self.run_batch([j.payload for j in jobs]))
-            if len(results) != len(jobs):
-                raise RuntimeError(f"run_batch returned {len(results)} results for {len(jobs)} payloads")
+            results = self.run_batch([j.payload for j in jobs])
+            streamed = not isinstance(results, Sequence)
+            got = []
+            for result in results:
+                if len(got) == len(jobs):
+                    raise RuntimeError(f"run_batch returned more than {len(jobs)} results")
+                got.append(result)
+                if streamed and len(got) < len(jobs):
+                    self._answer(jobs[answered], result, waits[answered], time.monotonic() - start, len(jobs))
+                    answered += 1
+            if len(got) != len(jobs):
+                raise RuntimeError(f"run_batch returned {len(got)} results for {len(jobs)} payloads")
         except Exception as exc:
             if len(jobs) == 1:
                 log.warning("inference failed: %s: %s", type(exc).__name__, exc)
-                results = [exc]
+                got = [exc]
             else:  # isolate: a bad payload fails alone, the others still get their results
-                log.warning("batch of %d failed (%s); running its jobs one by one", len(jobs), exc)
-                for job in jobs:
+                rest = jobs[answered:]
+                log.warning("batch of %d failed (%s); running its %d unanswered jobs one by one", len(jobs), exc,
+                            len(rest))  # fmt: skip
+                if answered:  # the answered part of a streamed group counts as a call of its own
+                    self._observe(jobs[:answered], time.monotonic() - start, waits[:answered])
+                for job in rest:
                     self._run_group([job])
                 return
         elapsed = time.monotonic() - start
+        self._observe(jobs, elapsed, waits)  # before the last answer: metrics never lag behind what clients saw
+        for job, result, wait in zip(jobs[answered:], got[answered:], waits[answered:], strict=True):
+            self._answer(job, result, wait, elapsed, len(jobs))
+
+    def _observe(self, jobs: list[_Job], elapsed: float, waits: list[float]) -> None:
         self._measure(sum(j.pixels for j in jobs), elapsed, len(jobs))
-        waits = [start - j.enqueued for j in jobs]
-        if self.on_batch is not None:  # before the answers, so that metrics never lag behind what clients saw
+        if self.on_batch is not None:
             try:
                 self.on_batch(len(jobs), elapsed, waits)
             except Exception:
                 log.exception("on_batch callback failed")
-        for job, result, wait in zip(jobs, results, waits, strict=True):
-            if isinstance(result, Exception):
-                self._resolve(job, None, result)
-            else:
-                self._resolve(job, Done(result, wait, elapsed, len(jobs)), None)
+
+    def _answer(self, job: _Job, result: Any, wait: float, elapsed: float, size: int) -> None:
+        if isinstance(result, Exception):
+            self._resolve(job, None, result)
+        else:
+            self._resolve(job, Done(result, wait, elapsed, size), None)
 
     @staticmethod
     def _resolve(job: _Job, value: Any, error: BaseException | None) -> None:

@@ -253,6 +253,9 @@ class Runtime:
 
     def _predict(self, items: list[pipeline.Prepared]):
         workers = max(1, self.inference_workers // self.consumers)
+        if workers == 1 and self.network_batch_size == 1:
+            # one network call per image on this thread: each image's features go out as soon as they exist
+            return (pipeline.predict(self.model, [item], 1, 1)[0] for item in items)
         return pipeline.predict(self.model, items, workers, self.network_batch_size)
 
     async def extract_all(

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
@@ -290,3 +291,77 @@ def test_on_cpu_each_inference_worker_is_a_batcher_thread(model):
         for image, r in zip(images, responses, strict=True):
             assert r.status_code == 200, r.text
             assert_same_features(wire.decode_extract(r.content), model.extract(image).numpy())
+        # one image per network call: a gathered batch yields each image's features as they come
+        items = [runtime.decode_and_prepare(encode(im), "image/png", runtime.config()) for im in images[:2]]
+        streamed = runtime._predict(items)
+        assert isinstance(streamed, Iterator)
+        for image, features in zip(images[:2], streamed, strict=True):
+            assert_same_features(features, model.extract(image).numpy())
+
+
+def test_a_streamed_group_answers_each_job_as_its_result_exists():
+    """``run_batch`` yielding results one by one: the first job's answer does not wait for the group's last."""
+    release = __import__("threading").Event()
+    sizes = []
+
+    def run(payloads):
+        for p in payloads:
+            if p == "hold":
+                assert release.wait(WAIT_S)
+            yield p.upper()
+
+    batcher = Batcher(
+        run, max_batch_size=2, max_delay_s=5.0, max_batch_pixels=100, max_queue=8,
+        on_batch=lambda size, *_: sizes.append(size),
+    )  # fmt: skip
+    batcher.start()
+    try:
+
+        async def scenario():
+            deadline = time.monotonic() + WAIT_S
+            first = asyncio.ensure_future(batcher.submit("a", "k", 1, deadline))
+            held = asyncio.ensure_future(batcher.submit("hold", "k", 1, deadline))
+            done = await first  # answered while the second job of its group is still running
+            assert not held.done() and sizes == []
+            release.set()
+            return done, await held
+
+        first, second = _run(scenario())
+    finally:
+        release.set()
+        batcher.stop(timeout_s=WAIT_S)
+    assert (first.value, second.value) == ("A", "HOLD")
+    assert first.batch_size == second.batch_size == 2 and first.inference_s <= second.inference_s
+    assert sizes == [2]  # one group in the metrics, counted before its last answer
+
+
+def test_a_streamed_group_that_fails_midway_reruns_only_its_unanswered_jobs():
+    ran = []
+
+    def run(payloads):
+        for p in payloads:
+            ran.append(p)
+            yield 1.0 / p
+
+    sizes = []
+    batcher = Batcher(
+        run, max_batch_size=4, max_delay_s=5.0, max_batch_pixels=100, max_queue=16,
+        on_batch=lambda size, *_: sizes.append(size),
+    )  # fmt: skip
+    batcher.start()
+    try:
+
+        async def scenario():
+            deadline = time.monotonic() + WAIT_S
+            return await asyncio.gather(
+                *(batcher.submit(p, "k", 1, deadline) for p in (1, 2, 0, 4)), return_exceptions=True
+            )
+
+        results = _run(scenario())
+        assert batcher.running
+    finally:
+        batcher.stop(timeout_s=WAIT_S)
+    assert [results[0].value, results[1].value, results[3].value] == [1.0, 0.5, 0.25]
+    assert isinstance(results[2], ZeroDivisionError)
+    assert ran == [1, 2, 0, 0, 4]  # the two answered jobs ran once; the rest one by one
+    assert sizes == [2, 1, 1]  # the answered part, then the failing job and the last one alone
