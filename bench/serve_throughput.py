@@ -8,7 +8,9 @@
 4. p50/p95/p99 latency at 1, 4 and 16 concurrent clients (batching on);
 5. response bytes per image: msgpack float32, msgpack float16 descriptors, JSON;
 6. CPU seconds of the server process and of the load generator during 2., per image and in cores, and the cores
-   the whole machine left idle (idle, I/O wait and steal).
+   the whole machine left idle (idle, I/O wait and steal);
+7. the ratio of the best HTTP rate to the best in-process rate of each round and their median (the machine's speed
+   drifts between rounds; within a round the windows are seconds apart).
 
     .venv/bin/python bench/serve_throughput.py                     # ALIKE-N of --shared-weights if present
     .venv/bin/python bench/serve_throughput.py --duration 10 --device cuda --data DIR --shared-weights DIR
@@ -252,6 +254,7 @@ def main(argv: list[str] | None = None) -> int:
         base_done = base_s = single_done = single_s = par_done = par_s = 0.0
         cpu_on: dict[str, float] = {}
         on_runs, off_runs = [], []
+        round_ratios: list[float] = []  # best HTTP / best in-process of each round: drift between rounds cancels
         cores = torch.get_num_threads()
         for r in range(args.rounds):
             done, seconds = in_process(model, images, args.max_batch_size, window, args.max_requests)
@@ -272,6 +275,7 @@ def main(argv: list[str] | None = None) -> int:
             off_runs.append(loader.load(off_server.url, bodies, args.clients, window, args.max_requests, query))
             rate_on = len(on_runs[-1]["latencies"]) / on_runs[-1]["elapsed"]
             rate_off = len(off_runs[-1]["latencies"]) / off_runs[-1]["elapsed"]
+            round_ratios.append(max(rate_on, rate_off) / max(done / seconds, donep / secondsp, done1 / seconds1))
             print(f"round {r + 1}/{args.rounds}: in-process {done / seconds:.2f} ({cores} workers "
                   f"{donep / secondsp:.2f}, one by one {done1 / seconds1:.2f}), "
                   f"HTTP batching on {rate_on:.2f}, off {rate_off:.2f} images/s", flush=True)  # fmt: skip
@@ -308,11 +312,15 @@ def main(argv: list[str] | None = None) -> int:
 
     figures["ratio_http_vs_in_process"] = on["images_per_s"] / base
     figures["ratio_http_vs_best_in_process"] = max(on["images_per_s"], off["images_per_s"]) / max(base, single, par)
+    figures["ratio_http_vs_best_in_process_per_round"] = round_ratios
+    figures["ratio_http_vs_best_in_process_median_round"] = float(np.median(round_ratios))
     figures["ratio_batching_on_vs_off"] = on["images_per_s"] / max(off["images_per_s"], 1e-9)
     figures["load_average_end"] = os.getloadavg()[0]
     print()
     print(f"HTTP / in-process extract_batch : {figures['ratio_http_vs_in_process']:.2f}")
     print(f"best HTTP / best in-process     : {figures['ratio_http_vs_best_in_process']:.2f}  (any in-process mode)")
+    rounds, median = " ".join(f"{r:.2f}" for r in round_ratios), figures["ratio_http_vs_best_in_process_median_round"]
+    print(f"  per round                     : {rounds}  (median {median:.2f})")
     print(f"batching on / max_batch_size=1  : {figures['ratio_batching_on_vs_off']:.2f}")
     print("latency ms (batching on):")
     for clients in ("1", "4", str(args.clients)):
