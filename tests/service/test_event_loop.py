@@ -32,3 +32,30 @@ def test_every_route_dependency_is_a_coroutine_function():
     plain = sorted({f"{path}: {dep.call.__name__}" for path, dep in found
                     if dep.call is not None and not inspect.iscoroutinefunction(dep.call)})  # fmt: skip
     assert plain == []
+
+
+def test_results_are_converted_and_encoded_in_the_worker_pool(model, monkeypatch):
+    """Descriptor conversion (float16) and encoding run off the event loop, for one image and for a batch."""
+    import threading
+
+    from glfeat_contract import wire
+    from glfeat_service import pipeline
+
+    from .conftest import encode, make_image, serve
+
+    threads = []
+    to_result = pipeline.to_result
+
+    def recording(*args, **kwargs):
+        threads.append(threading.current_thread().name)
+        return to_result(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "to_result", recording)
+    body = encode(make_image(96, 64, seed=1))
+    with serve(model=model) as client:
+        one = client.post("/extract?descriptor_dtype=float16", content=body, headers={"content-type": "image/png"})
+        batch = client.post("/extract/batch?descriptor_dtype=float16", content=wire.encode_images([body, body]),
+                            headers={"content-type": wire.MSGPACK})  # fmt: skip
+    assert one.status_code == batch.status_code == 200
+    assert wire.decode_extract(one.content).descriptors.dtype.name == "float16"
+    assert len(threads) == 3 and all(name.startswith("glfeat-worker") for name in threads), threads

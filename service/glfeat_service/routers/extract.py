@@ -59,9 +59,25 @@ async def extract(
         runtime.quota.charge(request, 1)
         features, timings = await runtime.extract(data, content_type, config, until)
         timings["total_ms"] = (time.monotonic() - start) * 1e3
-        result = pipeline.to_result(features, descriptor_dtype(options), runtime.model_info, timings)
-        body = await runtime.in_pool(wire.encode_extract, result, fmt, deadline=until)
+        body = await runtime.in_pool(
+            _encode_one, features, descriptor_dtype(options), runtime.model_info, timings, fmt, deadline=until
+        )
     return _respond(body, fmt)
+
+
+def _encode_one(features, dtype: str | None, model_info: dict, timings: dict[str, float], fmt: str) -> bytes:
+    """Worker-pool step: features -> wire result (descriptors in ``dtype``) -> encoded body."""
+    return wire.encode_extract(pipeline.to_result(features, dtype, model_info, timings), fmt)
+
+
+def _encode_all(outcomes: list, dtype: str | None, model_info: dict, total_ms: float, fmt: str) -> bytes:
+    """Worker-pool step: per-image outcomes (features and timings, or item errors) -> encoded batch body."""
+    results = [
+        item if isinstance(item, wire.ItemError)
+        else pipeline.to_result(item[0], dtype, model_info, {**item[1], "total_ms": total_ms})
+        for item in outcomes
+    ]  # fmt: skip
+    return wire.encode_batch(results, fmt)
 
 
 async def _read_batch(request: Request, runtime: Runtime) -> list[tuple[bytes, str | None]]:
@@ -125,15 +141,12 @@ async def extract_batch(
     with runtime.batcher.admit(len(images)):
         outcomes = await runtime.extract_all(images, config, until, label="image {}", per_item=True)
         total_ms = (time.monotonic() - start) * 1e3
-        dtype = descriptor_dtype(options)
-        results = []
         for outcome in outcomes:
             if isinstance(outcome, wire.ItemError):
                 runtime.metrics.observe_item_error("/extract/batch", outcome.status)
-                results.append(outcome)
-                continue
-            features, timings = outcome
-            results.append(pipeline.to_result(features, dtype, runtime.model_info, {**timings, "total_ms": total_ms}))
         # the results are there: encoding them gets a moment even when items already ran into the deadline
-        body = await runtime.in_pool(wire.encode_batch, results, fmt, deadline=max(until, time.monotonic() + 5.0))
+        body = await runtime.in_pool(
+            _encode_all, outcomes, descriptor_dtype(options), runtime.model_info, total_ms, fmt,
+            deadline=max(until, time.monotonic() + 5.0),
+        )  # fmt: skip
     return _respond(body, fmt)
