@@ -7,8 +7,9 @@
 3. the same load with ``--max-batch-size 1`` (batching off); ratio of 2. to 3.;
 4. p50/p95/p99 latency at 1, 4 and 16 concurrent clients (batching on);
 5. response bytes per image: msgpack float32, msgpack float16 descriptors, JSON;
-6. CPU seconds of the server process and of the load generator during 2., per image and in cores, and the cores
-   the whole machine left idle (idle, I/O wait and steal);
+6. CPU seconds of the server process (its inference threads apart) and of the load generator during 2., per image
+   and in cores, beside the in-process CPU per image of 1. with workers, and the cores the whole machine left idle
+   (idle, I/O wait and steal);
 7. the ratio of the best HTTP rate to the best in-process rate of each round and their median (the machine's speed
    drifts between rounds; within a round the windows are seconds apart).
 
@@ -83,28 +84,38 @@ def in_process(
     workers: int = 1,
     threads: int | None = None,
     network_batch: int | None = None,
-) -> tuple[int, float]:
-    """Images done and seconds taken by back-to-back ``extract_batch`` calls for about ``duration`` s, with
+) -> tuple[int, float, float]:
+    """Images done, seconds and CPU seconds of this process taken by back-to-back ``extract_batch`` calls for about
+    ``duration`` s, with
     ``workers`` threads sharing each batch and ``threads`` torch threads (process-wide, restored after)."""
 
     before = torch.get_num_threads()
     torch.set_num_threads(threads or before)
     try:
-        done, start = 0, time.perf_counter()
+        done, start, cpu = 0, time.perf_counter(), time.process_time()
         while time.perf_counter() - start < duration and done < max_images:
             chunk = [images[(done + i) % len(images)] for i in range(batch_size)]
             model.extract_batch(chunk, batch_size=network_batch or batch_size, workers=workers)
             done += batch_size
-        return done, time.perf_counter() - start
+        return done, time.perf_counter() - start, time.process_time() - cpu
     finally:
         torch.set_num_threads(before)
 
 
 # ---------------------------------------------------------------------------------------------------- server
-def process_cpu_seconds(pid: int) -> float:
-    """User + system CPU seconds of process ``pid`` so far (Linux ``/proc``)."""
+def process_cpu_seconds(pid: int | str) -> float:
+    """User + system CPU seconds of process ``pid`` (or ``"pid/task/tid"``: one thread) so far (Linux ``/proc``)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def thread_cpu_seconds(pid: int) -> dict[int, float]:
+    """User + system CPU seconds of each thread of process ``pid`` so far (Linux ``/proc``)."""
+    out = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        with contextlib.suppress(FileNotFoundError):  # a thread that ended meanwhile
+            out[int(tid)] = process_cpu_seconds(f"{pid}/task/{tid}")
+    return out
 
 
 def machine_idle_seconds() -> float:
@@ -116,14 +127,18 @@ def machine_idle_seconds() -> float:
 
 
 @contextlib.contextmanager
-def cpu_seconds(server_pid: int):
-    """CPU seconds of the server process and of the machine left idle over the block, and the block's wall time."""
+def cpu_seconds(server_pid: int, busiest: int = 2):
+    """CPU seconds of the server process and of the machine left idle over the block, and the block's wall time;
+    ``server_busiest``: the CPU seconds of the server's ``busiest`` threads (its inference workers under load)."""
     out: dict[str, float] = {}
+    threads = thread_cpu_seconds(server_pid)
     server, idle, wall = process_cpu_seconds(server_pid), machine_idle_seconds(), time.perf_counter()
     yield out
     out["server"] = process_cpu_seconds(server_pid) - server
     out["idle"] = machine_idle_seconds() - idle
     out["wall"] = time.perf_counter() - wall
+    used = sorted((t - threads.get(tid, 0.0) for tid, t in thread_cpu_seconds(server_pid).items()), reverse=True)
+    out["server_busiest"] = sum(used[:busiest])
 
 
 def Server(weights: str | None, device: str, threads: int | None, **flags):
@@ -251,23 +266,25 @@ def main(argv: list[str] | None = None) -> int:
         Server(weights, args.device, args.threads, max_batch_size=1, **common) as off_server,
     ):
         model.extract_batch(images[: args.max_batch_size], batch_size=args.max_batch_size)  # warm-up
-        base_done = base_s = single_done = single_s = par_done = par_s = 0.0
+        base_done = base_s = single_done = single_s = par_done = par_s = par_cpu = 0.0
         cpu_on: dict[str, float] = {}
         on_runs, off_runs = [], []
         round_ratios: list[float] = []  # best HTTP / best in-process of each round: drift between rounds cancels
         cores = torch.get_num_threads()
         for r in range(args.rounds):
-            done, seconds = in_process(model, images, args.max_batch_size, window, args.max_requests)
+            done, seconds, _ = in_process(model, images, args.max_batch_size, window, args.max_requests)
             base_done, base_s = base_done + done, base_s + seconds
             # the server's CPU default: one image per network call, one worker per core, one torch thread each
-            donep, secondsp = in_process(model, images, args.max_batch_size, window, args.max_requests, cores, 1, 1)
-            par_done, par_s = par_done + donep, par_s + secondsp
-            done1, seconds1 = in_process(model, images, 1, window, args.max_requests)
+            donep, secondsp, cpup = in_process(
+                model, images, args.max_batch_size, window, args.max_requests, cores, 1, 1
+            )
+            par_done, par_s, par_cpu = par_done + donep, par_s + secondsp, par_cpu + cpup
+            done1, seconds1, _ = in_process(model, images, 1, window, args.max_requests)
             single_done, single_s = single_done + done1, single_s + seconds1
             # a server left idle through the other windows answers slower at first; the in-process windows run back
             # to back and need none
             loader.load(on_server.url, bodies, args.clients, args.warmup, args.max_requests, query)
-            with cpu_seconds(on_server.proc.pid) as cpu:
+            with cpu_seconds(on_server.proc.pid, busiest=cores) as cpu:
                 on_runs.append(loader.load(on_server.url, bodies, args.clients, window, args.max_requests, query))
             cpu = {**cpu, "load_generator": on_runs[-1]["cpu_s"], "load_wall": on_runs[-1]["elapsed"]}
             cpu_on = {k: cpu_on.get(k, 0.0) + v for k, v in cpu.items()}
@@ -283,6 +300,7 @@ def main(argv: list[str] | None = None) -> int:
         figures["in_process_one_by_one_images_per_s"] = single
         figures["in_process_extract_batch_workers_images_per_s"] = par
         figures["in_process_workers"] = cores
+        figures["in_process_extract_batch_workers_ms_cpu_per_image"] = par_cpu / par_done * 1e3
         on, off = summary(on_runs, args.clients), summary(off_runs, args.clients)
         figures["in_process_extract_batch_images_per_s"] = base
         figures["http_batching_on"] = {**on, "mean_batch_size": batch_histogram(on_server.url)}
@@ -293,6 +311,17 @@ def main(argv: list[str] | None = None) -> int:
             "cores_load_generator": cpu_on["load_generator"] / cpu_on["load_wall"],
             "cores_idle_machine": cpu_on["idle"] / cpu_on["wall"],
             "ms_per_image_server": cpu_on["server"] / cpu_on["wall"] * cpu_on["load_wall"] / served * 1e3,
+            # the inference workers (one thread per core, the busiest) and everything else: decoding, HTTP, encoding
+            "ms_per_image_server_inference_threads": cpu_on["server_busiest"]
+            / cpu_on["wall"]
+            * cpu_on["load_wall"]
+            / served
+            * 1e3,
+            "ms_per_image_server_other_threads": (cpu_on["server"] - cpu_on["server_busiest"])
+            / cpu_on["wall"]
+            * cpu_on["load_wall"]
+            / served
+            * 1e3,
             "ms_per_image_load_generator": cpu_on["load_generator"] / served * 1e3,
         }
         print(f"in-process extract_batch(batch_size={args.max_batch_size}): {base:.2f} images/s")
@@ -302,6 +331,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"HTTP {args.clients} clients, batching on : {json.dumps(figures['http_batching_on'])}")
         print(f"HTTP {args.clients} clients, batching off: {json.dumps(off)}", flush=True)
         print(f"HTTP {args.clients} clients, batching on, CPU: {json.dumps(figures['http_batching_on_cpu'])}")
+        c, own = figures["http_batching_on_cpu"], figures["in_process_extract_batch_workers_ms_cpu_per_image"]
+        print(
+            f"CPU per image: in-process {cores} workers {own:.1f} ms; server {c['ms_per_image_server']:.1f} ms = "
+            f"inference threads {c['ms_per_image_server_inference_threads']:.1f} + other threads "
+            f"{c['ms_per_image_server_other_threads']:.1f}"
+        )
         figures["latency"] = {str(args.clients): on}
         for clients in (1, 4):
             res = summary([loader.load(on_server.url, bodies, clients, window, args.max_requests, query)], clients)
