@@ -29,6 +29,21 @@ from .model import GLFeat
 WARMUP_SIDE = 64
 
 
+#: OpenCV's decoding straight to RGB (4.10 and later; ``None`` before): no separate BGR -> RGB pass, which OpenCV
+#: splits over threads of its own that busy-wait beside the inference threads.
+IMREAD_RGB: int | None = getattr(cv2, "IMREAD_COLOR_RGB", None)
+
+
+def imdecode_rgb(data) -> np.ndarray | None:
+    """Encoded image bytes -> H x W x 3 uint8 RGB as ``cv2.imdecode(..., IMREAD_COLOR)`` then BGR -> RGB gives them
+    (EXIF orientation applied, alpha dropped, gray replicated, 16 bits scaled to 8); ``None`` when OpenCV cannot
+    decode them."""
+    pixels = cv2.imdecode(np.frombuffer(data, np.uint8), IMREAD_RGB or cv2.IMREAD_COLOR)
+    if pixels is None or IMREAD_RGB or pixels.ndim != 3:
+        return pixels
+    return cv2.cvtColor(pixels, cv2.COLOR_BGR2RGB, dst=pixels)  # in place: no second full-size copy
+
+
 def decode(source) -> np.ndarray:
     """An image file, encoded bytes or an array -> what the service decodes: H x W x 3 uint8 RGB with the EXIF
     orientation applied (OpenCV's ``IMREAD_COLOR``). An array is returned as it is.
@@ -41,10 +56,10 @@ def decode(source) -> np.ndarray:
         return source
     if isinstance(source, str | os.PathLike):
         source = Path(source).read_bytes()
-    bgr = cv2.imdecode(np.frombuffer(bytes(source), np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None or bgr.size == 0:
+    rgb = imdecode_rgb(bytes(source))
+    if rgb is None or rgb.size == 0:
         raise ValueError("cannot decode the image (corrupt, truncated or not an image format OpenCV reads)")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=bgr)
+    return rgb
 
 
 def wire_result(

@@ -20,7 +20,6 @@ import io
 import warnings
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -28,6 +27,7 @@ from PIL import Image, UnidentifiedImageError
 
 from glfeat import inference as inf
 from glfeat.config import ExtractConfig
+from glfeat.in_process import imdecode_rgb
 from glfeat.model import PreparedImage, prepared_at_scales
 
 #: Media types the service decodes, and Pillow's name of each format.
@@ -139,13 +139,13 @@ def decode_pixels(data: bytes, kind: str, width: int, height: int) -> np.ndarray
 
     Alpha is dropped, grayscale is replicated to three channels, 16-bit images are scaled to 8 bits.
     """
-    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None or bgr.ndim != 3 or bgr.shape[0] == 0 or bgr.shape[1] == 0:
+    rgb = imdecode_rgb(data)
+    if rgb is None or rgb.ndim != 3 or rgb.shape[0] == 0 or rgb.shape[1] == 0:
         raise ImageError(400, f"cannot decode the {kind} image data (corrupt or truncated)")
-    h, w = bgr.shape[:2]
+    h, w = rgb.shape[:2]
     if {w, h} != {width, height}:  # the header said otherwise: refuse rather than trust either
         raise ImageError(400, f"decoded {w} x {h} pixels but the header says {width} x {height}")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=bgr)  # in place: no second full-size copy
+    return rgb
 
 
 def network_input_pixels(width: int, height: int, resize: int | None) -> int:

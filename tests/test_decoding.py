@@ -1,0 +1,70 @@
+"""``glfeat.in_process.imdecode_rgb``, the decoder of the service and of the in-process extractor, gives exactly the
+pixels of OpenCV's ``IMREAD_COLOR`` turned to RGB, for every format and pixel layout the service takes."""
+
+from __future__ import annotations
+
+import io
+
+import cv2
+import numpy as np
+import pytest
+from PIL import Image
+
+from glfeat.in_process import decode, imdecode_rgb
+
+
+def reference(data: bytes) -> np.ndarray:
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+def _pixels(channels: int, dtype=np.uint8) -> np.ndarray:
+    rng = np.random.default_rng(channels)
+    top = np.iinfo(dtype).max
+    small = rng.integers(0, top, (12, 16, channels), dtype=np.int64).astype(dtype)
+    return cv2.resize(small, (64, 48), interpolation=cv2.INTER_LINEAR).reshape(48, 64, channels)
+
+
+CASES = {
+    "jpeg color": (".jpg", _pixels(3)),
+    "jpeg gray": (".jpg", _pixels(1)),
+    "png rgba": (".png", _pixels(4)),
+    "png gray": (".png", _pixels(1)),
+    "png 16-bit": (".png", _pixels(3, np.uint16)),
+    "tiff": (".tiff", _pixels(3)),
+    "webp": (".webp", _pixels(3)),
+    "bmp": (".bmp", _pixels(3)),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_imdecode_rgb_equals_opencv_color_in_rgb_order(name):
+    ext, pixels = CASES[name]
+    ok, buf = cv2.imencode(ext, pixels)
+    assert ok
+    data = buf.tobytes()
+    rgb = imdecode_rgb(data)
+    assert rgb.dtype == np.uint8 and rgb.shape == (48, 64, 3)
+    np.testing.assert_array_equal(rgb, reference(data))
+    np.testing.assert_array_equal(decode(data), rgb)
+
+
+def test_exif_orientation_is_applied_as_opencv_applies_it():
+    buf = io.BytesIO()
+    exif = Image.Exif()
+    exif[0x0112] = 6  # rotate 90 degrees clockwise on display
+    Image.fromarray(_pixels(3)).save(buf, "JPEG", quality=95, exif=exif)
+    rgb = imdecode_rgb(buf.getvalue())
+    assert rgb.shape == (64, 48, 3)
+    np.testing.assert_array_equal(rgb, reference(buf.getvalue()))
+
+
+def test_real_photos(data_dir):
+    for photo in sorted((data_dir / "photos").rglob("*.jpg"))[:5]:
+        data = photo.read_bytes()
+        np.testing.assert_array_equal(imdecode_rgb(data), reference(data))
+
+
+def test_undecodable_bytes():
+    assert imdecode_rgb(b"\xff\xd8\xff not a jpeg") is None
+    with pytest.raises(ValueError, match="cannot decode"):
+        decode(b"\xff\xd8\xff not a jpeg")
