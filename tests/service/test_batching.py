@@ -107,22 +107,29 @@ def _run(coro):
     return asyncio.run(asyncio.wait_for(coro, WAIT_S))
 
 
-def test_a_failing_batch_is_retried_one_by_one_and_the_loop_survives():
-    sizes = []
+def _recording_batcher(run_batch, sizes: list, max_batch_size: int = 4) -> Batcher:
+    """A started batcher over ``run_batch`` that appends each group's size to ``sizes``."""
     batcher = Batcher(
-        _reciprocals, max_batch_size=4, max_delay_s=5.0, max_batch_pixels=100, max_queue=16,
+        run_batch, max_batch_size=max_batch_size, max_delay_s=5.0, max_batch_pixels=100, max_queue=16,
         on_batch=lambda size, *_: sizes.append(size),
     )  # fmt: skip
     batcher.start()
+    return batcher
+
+
+async def _submit_all(batcher: Batcher, payloads) -> list:
+    """Each payload's ``Done`` (or exception), submitted at once with one key."""
+    deadline = time.monotonic() + WAIT_S
+    return await asyncio.gather(*(batcher.submit(p, "k", 1, deadline) for p in payloads), return_exceptions=True)
+
+
+def test_a_failing_batch_is_retried_one_by_one_and_the_loop_survives():
+    sizes = []
+    batcher = _recording_batcher(_reciprocals, sizes)
     try:
 
         async def scenario():
-            deadline = time.monotonic() + WAIT_S
-            first = await asyncio.gather(
-                *(batcher.submit(p, "k", 1, deadline) for p in (1, 0, 2, 4)), return_exceptions=True
-            )
-            second = await asyncio.gather(*(batcher.submit(p, "k", 1, deadline) for p in (5, 8, 10, 20)))
-            return first, second
+            return await _submit_all(batcher, (1, 0, 2, 4)), await _submit_all(batcher, (5, 8, 10, 20))
 
         first, second = _run(scenario())
     finally:
@@ -310,11 +317,7 @@ def test_a_streamed_group_answers_each_job_as_its_result_exists():
                 assert release.wait(WAIT_S)
             yield p.upper()
 
-    batcher = Batcher(
-        run, max_batch_size=2, max_delay_s=5.0, max_batch_pixels=100, max_queue=8,
-        on_batch=lambda size, *_: sizes.append(size),
-    )  # fmt: skip
-    batcher.start()
+    batcher = _recording_batcher(run, sizes, max_batch_size=2)
     try:
 
         async def scenario():
@@ -344,20 +347,9 @@ def test_a_streamed_group_that_fails_midway_reruns_only_its_unanswered_jobs():
             yield 1.0 / p
 
     sizes = []
-    batcher = Batcher(
-        run, max_batch_size=4, max_delay_s=5.0, max_batch_pixels=100, max_queue=16,
-        on_batch=lambda size, *_: sizes.append(size),
-    )  # fmt: skip
-    batcher.start()
+    batcher = _recording_batcher(run, sizes)
     try:
-
-        async def scenario():
-            deadline = time.monotonic() + WAIT_S
-            return await asyncio.gather(
-                *(batcher.submit(p, "k", 1, deadline) for p in (1, 2, 0, 4)), return_exceptions=True
-            )
-
-        results = _run(scenario())
+        results = _run(_submit_all(batcher, (1, 2, 0, 4)))
         assert batcher.running
     finally:
         batcher.stop(timeout_s=WAIT_S)
