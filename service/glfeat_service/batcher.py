@@ -162,7 +162,8 @@ class Batcher:
 
     Args:
         run_batch: called on the inference thread with a list of payloads of one key; returns one result per payload
-            (an ``Exception`` instance in the list fails that job alone).
+            (an ``Exception`` instance in the list fails that job alone), as a list or as an iterator that yields
+            them in order (each job is then answered as soon as its result comes).
         max_batch_size: most jobs gathered into one batch.
         max_delay_s: longest wait for more jobs after the first one arrived (Triton's max queue delay).
         max_batch_pixels: most ``pixels`` in one batch; the job that would exceed it starts the next batch.
