@@ -37,7 +37,9 @@ IMREAD_RGB: int | None = getattr(cv2, "IMREAD_COLOR_RGB", None)
 def imdecode_rgb(data) -> np.ndarray | None:
     """Encoded image bytes -> H x W x 3 uint8 RGB as ``cv2.imdecode(..., IMREAD_COLOR)`` then BGR -> RGB gives them
     (EXIF orientation applied, alpha dropped, gray replicated, 16 bits scaled to 8); ``None`` when OpenCV cannot
-    decode them."""
+    decode them (empty bytes included)."""
+    if len(data) == 0:  # OpenCV asserts on an empty buffer instead of failing to decode
+        return None
     pixels = cv2.imdecode(np.frombuffer(data, np.uint8), IMREAD_RGB or cv2.IMREAD_COLOR)
     if pixels is None or IMREAD_RGB or pixels.ndim != 3:
         return pixels

@@ -64,7 +64,8 @@ def test_real_photos(data_dir):
         np.testing.assert_array_equal(imdecode_rgb(data), reference(data))
 
 
-def test_undecodable_bytes():
-    assert imdecode_rgb(b"\xff\xd8\xff not a jpeg") is None
+@pytest.mark.parametrize("data", [b"\xff\xd8\xff not a jpeg", b""])
+def test_undecodable_bytes(data):
+    assert imdecode_rgb(data) is None
     with pytest.raises(ValueError, match="cannot decode"):
-        decode(b"\xff\xd8\xff not a jpeg")
+        decode(data)
