@@ -10,12 +10,12 @@ from pathlib import Path
 
 
 def _extract(args: argparse.Namespace) -> int:
-    import cv2
     import numpy as np
     import torch
 
     from . import GLFeat, preset
     from .allocator import retain_unless_disabled
+    from .in_process import decode
 
     retain_unless_disabled()  # serve, eval and train apply it in their own entry points
     if args.threads:
@@ -26,11 +26,12 @@ def _extract(args: argparse.Namespace) -> int:
     if args.resize:
         options["resize"] = args.resize
     for path in args.images:
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if bgr is None:
+        try:
+            rgb = decode(Path(path))
+        except (OSError, ValueError):  # missing, a folder, unreadable, not an image
             print(f"error: cannot read an image from {path}", file=sys.stderr)
             return 2
-        feats = model.extract(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), config=config, **options).numpy()
+        feats = model.extract(rgb, config=config, **options).numpy()
         summary = {"image": str(path), "size": feats.image_size, "keypoints": len(feats), "weights": model.weights_name}
         if args.out:
             out = Path(args.out)

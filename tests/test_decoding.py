@@ -69,3 +69,26 @@ def test_undecodable_bytes(data):
     assert imdecode_rgb(data) is None
     with pytest.raises(ValueError, match="cannot decode"):
         decode(data)
+
+
+def test_glfeat_extract_command_reads_files_as_the_library_decodes_them(tmp_path, capsys):
+    """``glfeat extract``: the features of a file equal ``extract`` of its decoded pixels; a file that is not an
+    image, or none at all, is refused with exit status 2 and a line naming it."""
+    import glfeat
+    from glfeat import cli
+
+    path = tmp_path / "photo.jpg"
+    ok, buf = cv2.imencode(".jpg", _pixels(3))
+    assert ok
+    path.write_bytes(buf.tobytes())
+    out = tmp_path / "photo.npz"
+    assert cli.main(["extract", str(path), "--out", str(out), "--max-keypoints", "64", "--device", "cpu"]) == 0
+    saved = np.load(out)
+    expected = glfeat.GLFeat.from_pretrained(device="cpu").extract(reference(path.read_bytes()), max_keypoints=64)
+    np.testing.assert_array_equal(saved["keypoints"], expected.numpy().keypoints)
+    np.testing.assert_array_equal(saved["descriptors"], expected.numpy().descriptors)
+    capsys.readouterr()
+    (tmp_path / "broken.jpg").write_bytes(b"\xff\xd8\xff not a jpeg")
+    for bad in (tmp_path / "broken.jpg", tmp_path / "missing.jpg", tmp_path):
+        assert cli.main(["extract", str(bad), "--device", "cpu"]) == 2
+        assert f"cannot read an image from {bad}" in capsys.readouterr().err
