@@ -306,22 +306,16 @@ def main(argv: list[str] | None = None) -> int:
         figures["http_batching_on"] = {**on, "mean_batch_size": batch_histogram(on_server.url)}
         figures["http_batching_off"] = off
         served = sum(len(run["latencies"]) for run in on_runs)
+        # server CPU seconds per served image: its CPU over the measured walls, scaled to the load's wall
+        ms_per_image = cpu_on["load_wall"] / cpu_on["wall"] / served * 1e3
         figures["http_batching_on_cpu"] = {
             "cores_server": cpu_on["server"] / cpu_on["wall"],
             "cores_load_generator": cpu_on["load_generator"] / cpu_on["load_wall"],
             "cores_idle_machine": cpu_on["idle"] / cpu_on["wall"],
-            "ms_per_image_server": cpu_on["server"] / cpu_on["wall"] * cpu_on["load_wall"] / served * 1e3,
+            "ms_per_image_server": cpu_on["server"] * ms_per_image,
             # the inference workers (one thread per core, the busiest) and everything else: decoding, HTTP, encoding
-            "ms_per_image_server_inference_threads": cpu_on["server_busiest"]
-            / cpu_on["wall"]
-            * cpu_on["load_wall"]
-            / served
-            * 1e3,
-            "ms_per_image_server_other_threads": (cpu_on["server"] - cpu_on["server_busiest"])
-            / cpu_on["wall"]
-            * cpu_on["load_wall"]
-            / served
-            * 1e3,
+            "ms_per_image_server_inference_threads": cpu_on["server_busiest"] * ms_per_image,
+            "ms_per_image_server_other_threads": (cpu_on["server"] - cpu_on["server_busiest"]) * ms_per_image,
             "ms_per_image_load_generator": cpu_on["load_generator"] / served * 1e3,
         }
         print(f"in-process extract_batch(batch_size={args.max_batch_size}): {base:.2f} images/s")
