@@ -64,16 +64,25 @@ def decode(source) -> np.ndarray:
     return rgb
 
 
+def to_float16(array: np.ndarray) -> np.ndarray:
+    """``array.astype(np.float16)``, bit for bit (round to nearest even), through torch's vectorised cast: numpy's
+    float32 -> float16 cast goes element by element, an order of magnitude slower on a 5000 x 128 descriptor matrix."""
+    source = np.ascontiguousarray(array, np.float32)
+    if not source.flags.writeable:  # torch.from_numpy wants a writable buffer; the cast does not write to it
+        source = source.copy()
+    return torch.from_numpy(source).to(torch.float16).numpy()
+
+
 def wire_result(
     features: Features, descriptor_dtype: str | None, model: dict, timings: dict[str, float] | None = None
 ) -> wire.ExtractResult:
     """Numpy features as the service answers them: float32 keypoints and scores, descriptors in
     ``descriptor_dtype`` (``float16``, else float32)."""
-    dtype = np.float16 if descriptor_dtype == "float16" else np.float32
+    descriptors = np.asarray(features.descriptors, np.float32)
     return wire.ExtractResult(
         keypoints=np.asarray(features.keypoints, np.float32),
         scores=np.asarray(features.scores, np.float32),
-        descriptors=features.descriptors.astype(dtype, copy=False),
+        descriptors=to_float16(descriptors) if descriptor_dtype == "float16" else descriptors,
         image_size=tuple(features.image_size),
         model=model,
         timings=timings or {},
