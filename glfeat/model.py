@@ -154,6 +154,9 @@ class GLFeat(GLFeatNet):
         if backend == "torch" and (onnx_path is not None or providers is not None):
             raise ValueError("onnx_path and providers are options of backend='onnxruntime'")
         path = _resolve_weights(weights)
+        device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        if device.type == "cpu":  # before anything allocates: threads started from here on share one warm heap
+            retain_unless_disabled()
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
         if isinstance(ckpt, dict) and ckpt.get("format") == CHECKPOINT_FORMAT:
             model = cls(GLFeatConfig(**{**ckpt["config"], "channels": tuple(ckpt["config"]["channels"])}))
@@ -163,10 +166,7 @@ class GLFeat(GLFeatNet):
             model = cls.from_alike_state_dict(ckpt)
         else:
             raise RuntimeError(f"{path} is neither a GLFeat checkpoint ({CHECKPOINT_FORMAT}) nor an ALIKE-N state dict")
-        device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         model = model.to(device).eval()
-        if model.device.type == "cpu":
-            retain_unless_disabled()  # CPU inference reuses warm heap pages instead of faulting fresh ones in
         if backend == "onnxruntime":
             onnx.use_onnxruntime(model, onnx_path, providers)
         return model

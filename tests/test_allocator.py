@@ -48,6 +48,55 @@ def test_retained_memory_is_reused_without_page_faults():
     assert retained < 200  # the same pages reused warm
 
 
+# two threads, each allocating, touching and freeing 5 maps of 24 MiB at once (more than one 64 MiB heap of a
+# thread's own arena holds) 10 times over; prints the page faults of both threads
+THREAD_FAULTS = textwrap.dedent(
+    """
+    import resource, sys, threading
+    import numpy as np
+    from glfeat.allocator import retain_freed_memory
+    assert retain_freed_memory(arenas=None if sys.argv[1] == "glibc-arenas" else 1)
+    faults, both = [], threading.Barrier(2)
+    def work():
+        def one_round():
+            maps = [np.ones(24 << 20, np.uint8) for _ in range(5)]
+            del maps
+        maps = [np.ones(24 << 20, np.uint8) for _ in range(5)]
+        both.wait()  # the first touch of both threads' peak at once, not counted
+        del maps
+        both.wait()
+        before = resource.getrusage(resource.RUSAGE_THREAD).ru_minflt
+        for _ in range(10):
+            one_round()
+        faults.append(resource.getrusage(resource.RUSAGE_THREAD).ru_minflt - before)
+    threads = [threading.Thread(target=work) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    print(sum(faults))
+    """
+)
+
+
+@needs_glibc
+def test_threads_share_one_heap_that_keeps_freed_memory():
+    """What several inference threads (the service's CPU workers, ``extract_batch(workers=...)``) do: with a heap
+    per thread, glibc unmaps each freed mapping and every round faults its pages in again."""
+    own_arenas = int(subprocess.run([sys.executable, "-c", THREAD_FAULTS, "glibc-arenas"], capture_output=True,
+                                    text=True, check=True).stdout)  # fmt: skip
+    one_heap = int(subprocess.run([sys.executable, "-c", THREAD_FAULTS, "one"], capture_output=True, text=True,
+                                  check=True).stdout)  # fmt: skip
+    assert own_arenas > 5_000  # of 307,200 pages each thread touches
+    assert one_heap * 10 < own_arenas
+
+
+def test_bad_arena_counts_are_rejected():
+    for arenas in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="arenas"):
+            allocator.retain_freed_memory(arenas=arenas)
+
+
 @needs_glibc
 def test_applies_on_glibc():
     assert ctypes.util.find_library("c")

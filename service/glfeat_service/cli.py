@@ -9,6 +9,7 @@ import argparse
 import asyncio
 import gc
 import logging
+import os
 import signal
 import sys
 import types
@@ -177,14 +178,18 @@ def serve(settings: Settings) -> int:
     from .quota import parse_rate_limit
     from .runtime import StartupError, load_model
 
+    # first, before anything allocates: every thread started from here on shares one heap that keeps freed memory
+    retained = settings.retain_freed_memory and retain_freed_memory()
+    if not settings.retain_freed_memory:  # the library's own switch, which GLFeat.from_pretrained reads
+        os.environ["GLFEAT_RETAIN_FREED_MEMORY"] = "0"
     try:
         check_device(settings.device)  # a device torch cannot use: one line, before anything else is said or loaded
     except DeviceError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     logs.configure(settings.log_level, settings.log_format)
-    if settings.retain_freed_memory and retain_freed_memory():
-        logging.getLogger("glfeat.service").info("malloc keeps freed memory (glfeat.allocator)")
+    if retained:
+        logging.getLogger("glfeat.service").info("malloc keeps freed memory in one heap (glfeat.allocator)")
     try:
         check_startup(settings)  # keys file, open access off loopback, rate limit: before the model loads
         parse_rate_limit(settings.rate_limit)
