@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes.util
+import os
 import subprocess
 import sys
 import textwrap
@@ -89,6 +90,43 @@ def test_threads_share_one_heap_that_keeps_freed_memory():
                                   check=True).stdout)  # fmt: skip
     assert own_arenas > 5_000  # of 307,200 pages each thread touches
     assert one_heap * 10 < own_arenas
+
+
+# the shipped model on the CPU, extract_batch on two worker threads: minor page faults per image
+WORKER_FAULTS = textwrap.dedent(
+    """
+    import resource
+    import numpy as np
+    import torch
+    import glfeat
+    model = glfeat.GLFeat.from_pretrained("default", device="cpu")
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    image = np.repeat(np.repeat(rng.integers(0, 256, (60, 80, 3), dtype=np.uint8), 8, axis=0), 8, axis=1)
+    for _ in range(3):  # the heap grows to the peak of two threads' interleaved maps, not counted
+        model.extract_batch([image] * 6, batch_size=1, workers=2)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(2):  # calls of the same size: a call prepares all its images first
+        model.extract_batch([image] * 6, batch_size=1, workers=2)
+    print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 12)
+    """
+)
+
+
+@needs_glibc
+def test_from_pretrained_keeps_worker_threads_from_faulting_their_maps_in():
+    """What a user gets by default: ``from_pretrained`` on the CPU sets the allocator up before anything allocates,
+    so the worker threads of ``extract_batch`` reuse warm memory (``GLFEAT_RETAIN_FREED_MEMORY=0``: glibc's own)."""
+
+    def faults(env: dict[str, str]) -> float:
+        run = subprocess.run([sys.executable, "-c", WORKER_FAULTS], capture_output=True, text=True, check=True,
+                             env={**os.environ, **env})  # fmt: skip
+        return float(run.stdout.strip().splitlines()[-1])
+
+    glibc_default = faults({"GLFEAT_RETAIN_FREED_MEMORY": "0"})
+    default = faults({})
+    assert glibc_default > 1000, glibc_default  # a 640x480 extraction's maps come to tens of MB
+    assert default * 4 < glibc_default, (default, glibc_default)
 
 
 def test_bad_arena_counts_are_rejected():
