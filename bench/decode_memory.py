@@ -37,7 +37,7 @@ CHILD = textwrap.dedent(
     def one():
         config = runtime.config(resize=2048)
         if library:
-            runtime.model.prepare(decode.decode_image(data, "image/png", runtime.limits), config)
+            runtime.model.prepare(decode.decode_pixels(data, *runtime.check_header(data, "image/png", config)), config)
         else:
             runtime.decode_and_prepare(data, "image/png", config)
     gc.collect()

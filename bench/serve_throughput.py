@@ -10,8 +10,10 @@
 6. CPU seconds of the server process (its inference threads apart) and of the load generator during 2., per image
    and in cores, beside the in-process CPU per image of 1. with workers, and the cores the whole machine left idle
    (idle, I/O wait and steal);
-7. the ratio of the best HTTP rate to the best in-process rate of each round and their median (the machine's speed
-   drifts between rounds; within a round the windows are seconds apart).
+7. the ratio of the best HTTP rate to the best in-process rate (modes of 1. and 8.) of each round and their median
+   (the machine's speed drifts between rounds; within a round the windows are seconds apart);
+8. in-process from the same JPEG bytes the clients send: one worker per core decoding and extracting one image at a
+   time (what a program holding the files does without the service), one of the in-process modes of 7.
 
     .venv/bin/python bench/serve_throughput.py                     # ALIKE-N of --shared-weights if present
     .venv/bin/python bench/serve_throughput.py --duration 10 --device cuda --data DIR --shared-weights DIR
@@ -23,12 +25,13 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import multiprocessing
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -45,6 +48,7 @@ from shared_paths import add_path_flags  # noqa: E402
 
 import glfeat  # noqa: E402
 from glfeat.data import alike_n_checkpoint  # noqa: E402
+from glfeat.in_process import decode  # noqa: E402
 
 
 def load_images(data: Path, count: int, size=(640, 480)) -> list[np.ndarray]:
@@ -100,6 +104,36 @@ def in_process(
         return done, time.perf_counter() - start, time.process_time() - cpu
     finally:
         torch.set_num_threads(before)
+
+
+def in_process_from_jpeg(model, bodies: list[bytes], duration: float, max_images: int, workers: int):
+    """Images done and seconds of ``workers`` threads each decoding a JPEG of ``bodies`` and extracting its features
+    (``glfeat.in_process.decode`` then ``extract``, one torch thread per worker), for about ``duration`` s: what a
+    program holding the same files as the HTTP clients does without the service."""
+    before, threads = torch.get_num_threads(), model.cpu_threads
+    torch.set_num_threads(1)
+    model.cpu_threads = 1  # each worker one torch thread, as the service's inference workers
+    counter = itertools.count()
+
+    def worker() -> int:
+        done = 0
+        while time.perf_counter() < stop_at:
+            n = next(counter)
+            if n >= max_images:
+                break
+            model.extract(decode(bodies[n % len(bodies)]))
+            done += 1
+        return done
+
+    try:
+        start = time.perf_counter()
+        stop_at = start + duration
+        with ThreadPoolExecutor(workers) as pool:
+            done = sum(pool.map(lambda _: worker(), range(workers)))
+        return done, time.perf_counter() - start
+    finally:
+        torch.set_num_threads(before)
+        model.cpu_threads = threads
 
 
 # ---------------------------------------------------------------------------------------------------- server
@@ -266,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
         Server(weights, args.device, args.threads, max_batch_size=1, **common) as off_server,
     ):
         model.extract_batch(images[: args.max_batch_size], batch_size=args.max_batch_size)  # warm-up
-        base_done = base_s = single_done = single_s = par_done = par_s = par_cpu = 0.0
+        base_done = base_s = single_done = single_s = par_done = par_s = par_cpu = jpeg_done = jpeg_s = 0.0
         cpu_on: dict[str, float] = {}
         on_runs, off_runs = [], []
         round_ratios: list[float] = []  # best HTTP / best in-process of each round: drift between rounds cancels
@@ -281,6 +315,8 @@ def main(argv: list[str] | None = None) -> int:
             par_done, par_s, par_cpu = par_done + donep, par_s + secondsp, par_cpu + cpup
             done1, seconds1, _ = in_process(model, images, 1, window, args.max_requests)
             single_done, single_s = single_done + done1, single_s + seconds1
+            donej, secondsj = in_process_from_jpeg(model, bodies, window, args.max_requests, cores)
+            jpeg_done, jpeg_s = jpeg_done + donej, jpeg_s + secondsj
             # a server left idle through the other windows answers slower at first; the in-process windows run back
             # to back and need none
             loader.load(on_server.url, bodies, args.clients, args.warmup, args.max_requests, query)
@@ -292,11 +328,13 @@ def main(argv: list[str] | None = None) -> int:
             off_runs.append(loader.load(off_server.url, bodies, args.clients, window, args.max_requests, query))
             rate_on = len(on_runs[-1]["latencies"]) / on_runs[-1]["elapsed"]
             rate_off = len(off_runs[-1]["latencies"]) / off_runs[-1]["elapsed"]
-            round_ratios.append(max(rate_on, rate_off) / max(done / seconds, donep / secondsp, done1 / seconds1))
+            best = max(done / seconds, donep / secondsp, done1 / seconds1, donej / secondsj)
+            round_ratios.append(max(rate_on, rate_off) / best)
             print(f"round {r + 1}/{args.rounds}: in-process {done / seconds:.2f} ({cores} workers "
-                  f"{donep / secondsp:.2f}, one by one {done1 / seconds1:.2f}), "
+                  f"{donep / secondsp:.2f}, one by one {done1 / seconds1:.2f}, from JPEG {donej / secondsj:.2f}), "
                   f"HTTP batching on {rate_on:.2f}, off {rate_off:.2f} images/s", flush=True)  # fmt: skip
         base, single, par = base_done / base_s, single_done / single_s, par_done / par_s
+        figures["in_process_from_jpeg_workers_images_per_s"] = jpeg_done / jpeg_s
         figures["in_process_one_by_one_images_per_s"] = single
         figures["in_process_extract_batch_workers_images_per_s"] = par
         figures["in_process_workers"] = cores
@@ -322,6 +360,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"in-process extract_batch({args.max_batch_size} images, 1 per call, {cores} workers x 1 thread): "
               f"{par:.2f} images/s")  # fmt: skip
         print(f"in-process extract_batch(batch_size=1): {single:.2f} images/s")
+        print(f"in-process from the same JPEGs ({cores} workers x (decode + extract), 1 thread each): "
+              f"{figures['in_process_from_jpeg_workers_images_per_s']:.2f} images/s")  # fmt: skip
         print(f"HTTP {args.clients} clients, batching on : {json.dumps(figures['http_batching_on'])}")
         print(f"HTTP {args.clients} clients, batching off: {json.dumps(off)}", flush=True)
         print(f"HTTP {args.clients} clients, batching on, CPU: {json.dumps(figures['http_batching_on_cpu'])}")
@@ -339,15 +379,23 @@ def main(argv: list[str] | None = None) -> int:
         figures["payload_bytes_per_image"] = payload_bytes(on_server.url, bodies[0])
     del model
 
+    modes = {
+        "extract_batch": base,
+        "one_by_one": single,
+        "extract_batch_workers": par,
+        "from_jpeg_workers": figures["in_process_from_jpeg_workers_images_per_s"],
+    }
+    figures["best_in_process_mode"] = max(modes, key=modes.get)
     figures["ratio_http_vs_in_process"] = on["images_per_s"] / base
-    figures["ratio_http_vs_best_in_process"] = max(on["images_per_s"], off["images_per_s"]) / max(base, single, par)
+    figures["ratio_http_vs_best_in_process"] = max(on["images_per_s"], off["images_per_s"]) / max(modes.values())
     figures["ratio_http_vs_best_in_process_per_round"] = round_ratios
     figures["ratio_http_vs_best_in_process_median_round"] = float(np.median(round_ratios))
     figures["ratio_batching_on_vs_off"] = on["images_per_s"] / max(off["images_per_s"], 1e-9)
     figures["load_average_end"] = os.getloadavg()[0]
     print()
     print(f"HTTP / in-process extract_batch : {figures['ratio_http_vs_in_process']:.2f}")
-    print(f"best HTTP / best in-process     : {figures['ratio_http_vs_best_in_process']:.2f}  (any in-process mode)")
+    print(f"best HTTP / best in-process     : {figures['ratio_http_vs_best_in_process']:.2f}  (any in-process mode; "
+          f"the best: {figures['best_in_process_mode']})")  # fmt: skip
     rounds, median = " ".join(f"{r:.2f}" for r in round_ratios), figures["ratio_http_vs_best_in_process_median_round"]
     print(f"  per round                     : {rounds}  (median {median:.2f})")
     print(f"batching on / max_batch_size=1  : {figures['ratio_batching_on_vs_off']:.2f}")

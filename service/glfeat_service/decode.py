@@ -1,10 +1,12 @@
 """Request bytes -> RGB pixels -> network input: content-type check, format sniffing, header-only size checks,
 decoding, and a memory-lean resize.
 
-Every function here is synchronous and runs in the service's worker pool, never on the event loop or the inference
-thread. The size checks read only the image header (Pillow parses dimensions without decoding pixels), so a
-decompression bomb, and an image whose network input (after ``resize``) would exceed the batch pixel budget, is
-refused before any pixel memory is allocated.
+Every function here is synchronous. Decoding runs in the service's worker pool, or on the inference thread where
+that thread decodes its own images (the CPU default, see :mod:`glfeat_service.runtime`), never on the event loop;
+the header checks run with it, or on the event loop before such an image is queued. The size checks read only the
+image header (Pillow parses dimensions without decoding pixels), so a decompression bomb, and an image whose
+network input (after ``resize``) would exceed the batch pixel budget, is refused before any pixel memory is
+allocated.
 
 Memory: an image is decoded once into H x W x 3 uint8 (converted to RGB in place). :func:`prepare_image` then gives
 exactly what ``GLFeat.prepare`` gives, but a downscaling ``resize`` runs on strips of rows: each strip becomes float
@@ -148,10 +150,15 @@ def decode_pixels(data: bytes, kind: str, width: int, height: int) -> np.ndarray
     return rgb
 
 
-def network_input_pixels(width: int, height: int, resize: int | None) -> int:
-    """Pixels of the padded network input of an image (either orientation gives the same count)."""
-    ph, pw = inf.padded_size(*inf.resized_size(height, width, resize))
-    return ph * pw
+def network_input_pixels(width: int, height: int, resize: int | None, scales: tuple[float, ...] = (1.0,)) -> int:
+    """Pixels of the padded network inputs of an image at ``scales`` (of its ``resize`` d size), all scales together,
+    as :func:`prepare_image` makes them; either orientation gives the same count."""
+    height, width = inf.resized_size(height, width, resize)
+    total = 0
+    for s in scales:
+        ph, pw = inf.padded_size(max(1, round(height * s)), max(1, round(width * s)))
+        total += ph * pw
+    return total
 
 
 def check_input_budget(width: int, height: int, resize: int | None, max_input_pixels: int) -> None:
@@ -163,25 +170,6 @@ def check_input_budget(width: int, height: int, resize: int | None, max_input_pi
             f"network input of {pw} x {ph} pixels exceeds max_batch_pixels={max_input_pixels}; "
             "ask for a smaller resize",
         )
-
-
-def decode_image(
-    data: bytes,
-    content_type: str | None,
-    limits: Limits,
-    resize: int | None = None,
-    max_input_pixels: int | None = None,
-) -> np.ndarray:
-    """The whole step: declared type -> sniffed format -> header limits -> pixels (H x W x 3 uint8 RGB).
-
-    With ``max_input_pixels``, an image whose network input after ``resize`` would exceed it is refused (413) from
-    its header, before decoding.
-    """
-    check_declared_type(content_type)
-    kind, width, height = read_header(data, limits)
-    if max_input_pixels is not None:
-        check_input_budget(width, height, resize, max_input_pixels)
-    return decode_pixels(data, kind, width, height)
 
 
 # ---------------------------------------------------------------------------------------------- lean resizing

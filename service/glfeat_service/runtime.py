@@ -1,5 +1,13 @@
 """What one app holds: settings, model, worker pool, batcher, metrics and readiness (:class:`Runtime`), and the
-steps every request goes through (decode and prepare in the worker pool, batch and predict on the inference thread).
+steps every request goes through: decode and prepare, batch and predict on the inference thread.
+
+Where an image is decoded depends on the device. On CUDA (and on CPU with batched network calls) it is decoded and
+prepared in the worker pool, so that the inference thread only feeds the device. On the CPU default (one image per
+network call, one inference thread per core) the request's header is checked on the event loop and the encoded
+image is queued as it is: the inference thread that runs it decodes, prepares and extracts it in one go, as a
+program extracting its own files on one thread per core would. The decoded pixels go straight from the decoder into
+the network on the same core, the queue holds encoded bytes instead of float network inputs, and an image takes two
+thread hand-offs fewer.
 """
 
 from __future__ import annotations
@@ -12,6 +20,7 @@ import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -25,7 +34,15 @@ from glfeat_contract import wire
 from . import pipeline
 from .auth import KeyStore
 from .batcher import Batcher, DeadlineExceeded, NotRunning, Overloaded, Slots
-from .decode import ImageError, Limits, decode_image
+from .decode import (
+    ImageError,
+    Limits,
+    check_declared_type,
+    check_input_budget,
+    decode_pixels,
+    network_input_pixels,
+    read_header,
+)
 from .errors import ServiceError
 from .metrics import Metrics
 from .quota import Quota
@@ -35,6 +52,18 @@ log = logging.getLogger("glfeat.service")
 
 #: The warm-up image (height, width): small, since the warm-up only has to load kernels and allocate once.
 WARMUP_SIZE = (192, 256)
+#: The first part of the batcher key of :class:`EncodedImage` jobs (prepared ones have their padded size as key).
+ENCODED = "encoded"
+
+
+@dataclass(frozen=True)
+class EncodedImage:
+    """A request's image as it arrived, header checked: the inference thread that runs it decodes it."""
+
+    data: bytes
+    content_type: str | None
+    config: ExtractConfig
+    header: tuple[str, int, int]  # what Runtime.check_header returned for ``data``
 
 
 class StartupError(RuntimeError):
@@ -117,6 +146,7 @@ class Runtime:
         self.inference_workers = 1
         self.network_batch_size: int | None = None
         self.consumers = 1  # inference threads of the batcher
+        self.decode_on_inference = False  # see the module docstring
         self.torch_threads = 0
         self._threads_before = 0
         self.precision = settings.precision  # resolved on the model's device in setup
@@ -140,6 +170,7 @@ class Runtime:
             self.network_batch_size = s.network_batch_size or 1
             # each worker gathers and runs its own batches: no core waits for another's last image of a batch
             self.consumers = self.inference_workers
+        self.decode_on_inference = self.network_batch_size == 1 and self.inference_workers == self.consumers
         threads = s.torch_threads or max(1, cores // self.inference_workers)
         torch.set_num_threads(threads)  # applies to every thread's first parallel region from now on
         self.model.cpu_threads = threads  # each extraction call on the CPU runs with these
@@ -230,28 +261,47 @@ class Runtime:
         except TimeoutError:
             raise DeadlineExceeded("the request deadline passed while decoding or encoding") from None
 
-    def decode_and_prepare(self, data: bytes, content_type: str | None, config: ExtractConfig) -> pipeline.Prepared:
-        """Worker-pool step: bytes -> pixels -> padded network input (all checks before the queue)."""
-        image = decode_image(
-            data, content_type, self.limits, resize=config.resize, max_input_pixels=self.settings.max_batch_pixels
-        )
-        w, h = pipeline.network_input_size(image.shape[1], image.shape[0], config.resize)
-        if w * h > self.settings.max_batch_pixels:
+    def check_header(self, data: bytes, content_type: str | None, config: ExtractConfig) -> tuple[str, int, int]:
+        """Every check an image allows before its pixels are decoded: declared type, format, the byte, pixel and side
+        limits, and its network inputs (all scales, after ``resize``) against ``max_batch_pixels``. Returns
+        ``(media_type, width, height)`` of the header (bounded work: fit for the event loop)."""
+        check_declared_type(content_type)
+        kind, width, height = read_header(data, self.limits)
+        check_input_budget(width, height, config.resize, self.settings.max_batch_pixels)
+        self._check_scales_budget(network_input_pixels(width, height, config.resize, config.scales), config)
+        return kind, width, height
+
+    def decode_and_prepare(
+        self, data: bytes, content_type: str | None, config: ExtractConfig, header: tuple[str, int, int] | None = None
+    ) -> pipeline.Prepared:
+        """Worker-pool (or inference-thread) step: bytes -> pixels -> padded network input; ``header``: what
+        :meth:`check_header` returned for these bytes (else it runs here)."""
+        kind, width, height = header or self.check_header(data, content_type, config)
+        return pipeline.prepare(self.model, decode_pixels(data, kind, width, height), config)
+
+    def _check_scales_budget(self, pixels: int, config: ExtractConfig) -> None:
+        """413 when the network inputs of an image's scales, together, exceed ``max_batch_pixels``."""
+        if pixels > self.settings.max_batch_pixels:
             raise ImageError(
                 413,
-                f"network input of {w} x {h} pixels exceeds max_batch_pixels={self.settings.max_batch_pixels}; "
-                "ask for a smaller resize",
-            )
-        prepared = pipeline.prepare(self.model, image, config)
-        if prepared.pixels > self.settings.max_batch_pixels:  # several scales: their inputs together
-            raise ImageError(
-                413,
-                f"multi-scale network inputs of {prepared.pixels} pixels in all (scales {list(config.scales)}) exceed "
+                f"multi-scale network inputs of {pixels} pixels in all (scales {list(config.scales)}) exceed "
                 f"max_batch_pixels={self.settings.max_batch_pixels}; ask for a smaller resize or fewer scales",
             )
-        return prepared
 
-    def _predict(self, items: list[pipeline.Prepared]):
+    def _decode_and_predict(self, item: EncodedImage) -> tuple[glfeat.Features, float] | ImageError:
+        """Inference-thread step of an :class:`EncodedImage`: its features and the seconds its decoding took, or the
+        error that refuses it (its job fails alone)."""
+        start = time.monotonic()
+        try:
+            prepared = self.decode_and_prepare(item.data, item.content_type, item.config, item.header)
+        except ImageError as err:
+            return err
+        decode_s = time.monotonic() - start
+        return pipeline.predict(self.model, [prepared], 1, 1)[0], decode_s
+
+    def _predict(self, items: list[pipeline.Prepared] | list[EncodedImage]):
+        if isinstance(items[0], EncodedImage):  # a group holds one key: all encoded or all prepared
+            return (self._decode_and_predict(item) for item in items)
         workers = max(1, self.inference_workers // self.consumers)
         if workers == 1 and self.network_batch_size == 1:
             # one network call per image on this thread: each image's features go out as soon as they exist
@@ -300,14 +350,28 @@ class Runtime:
     ) -> tuple[glfeat.Features, dict[str, float]]:
         """One image: decode + prepare in the pool, then batch + predict. Returns numpy features and timings."""
         start = time.monotonic()
-        prepared = await self.in_pool(self.decode_and_prepare, data, content_type, config, deadline=deadline)
-        decoded = time.monotonic()
-        done = await self.batcher.submit(prepared, prepared.key, prepared.pixels, deadline)
-        features = done.value
+        if self.decode_on_inference:  # the header's checks on the event loop: every refusal before the queue
+            header = self.check_header(data, content_type, config)
+            _, width, height = header
+            pixels = network_input_pixels(width, height, config.resize, config.scales)
+            # grouped by network input size, as prepared images are (stored orientation: only the grouping differs)
+            key = (ENCODED, pipeline.network_input_size(width, height, config.resize))
+            done = await self.batcher.submit(EncodedImage(data, content_type, config, header), key, pixels, deadline)
+            features, decode_s = done.value
+            timings = {
+                "decode_ms": decode_s * 1e3,
+                "queue_ms": done.queue_s * 1e3,
+                "inference_ms": (done.inference_s - decode_s) * 1e3,
+            }
+        else:
+            prepared = await self.in_pool(self.decode_and_prepare, data, content_type, config, deadline=deadline)
+            decoded = time.monotonic()
+            done = await self.batcher.submit(prepared, prepared.key, prepared.pixels, deadline)
+            features = done.value
+            timings = {
+                "decode_ms": (decoded - start) * 1e3,
+                "queue_ms": done.queue_s * 1e3,
+                "inference_ms": done.inference_s * 1e3,
+            }
         self.metrics.keypoints.observe(len(features))
-        timings = {
-            "decode_ms": (decoded - start) * 1e3,
-            "queue_ms": done.queue_s * 1e3,
-            "inference_ms": done.inference_s * 1e3,
-        }
         return features, timings

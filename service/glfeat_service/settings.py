@@ -69,7 +69,9 @@ class Settings(BaseSettings):
     max_delay_ms: float = Field(5.0, ge=0.0, le=10_000.0, description="longest wait for more images after the first")
     max_batch_pixels: int = Field(16_000_000, ge=1, description="most network-input pixels (padded) in one batch")
     max_queue: int = Field(64, ge=1, description="most images admitted at once (decoding, queued or running)")
-    decode_workers: int = Field(2, ge=1, le=64, description="threads that decode, pre-process and encode")
+    decode_workers: int = Field(
+        2, ge=1, le=64, description="threads that encode and match, and decode where inference threads do not (CUDA)"
+    )
     worker_nice: int = Field(
         10,
         ge=0,
