@@ -170,7 +170,8 @@ class Runtime:
             self.network_batch_size = s.network_batch_size or 1
             # each worker gathers and runs its own batches: no core waits for another's last image of a batch
             self.consumers = self.inference_workers
-        self.decode_on_inference = self.network_batch_size == 1 and self.inference_workers == self.consumers
+            # each thread one image per network call: it decodes its own images (see the module docstring)
+            self.decode_on_inference = self.network_batch_size == 1
         threads = s.torch_threads or max(1, cores // self.inference_workers)
         torch.set_num_threads(threads)  # applies to every thread's first parallel region from now on
         self.model.cpu_threads = threads  # each extraction call on the CPU runs with these
