@@ -37,7 +37,8 @@ CHILD = textwrap.dedent(
     def one():
         config = runtime.config(resize=2048)
         if library:
-            runtime.model.prepare(decode.decode_pixels(data, *runtime.check_header(data, "image/png", config)), config)
+            kind, width, height, _ = runtime.check_header(data, "image/png", config)
+            runtime.model.prepare(decode.decode_pixels(data, kind, width, height), config)
         else:
             runtime.decode_and_prepare(data, "image/png", config)
     gc.collect()

@@ -63,7 +63,7 @@ class EncodedImage:
     data: bytes
     content_type: str | None
     config: ExtractConfig
-    header: tuple[str, int, int]  # what Runtime.check_header returned for ``data``
+    header: tuple[str, int, int, int]  # what Runtime.check_header returned for ``data``
 
 
 class StartupError(RuntimeError):
@@ -262,22 +262,28 @@ class Runtime:
         except TimeoutError:
             raise DeadlineExceeded("the request deadline passed while decoding or encoding") from None
 
-    def check_header(self, data: bytes, content_type: str | None, config: ExtractConfig) -> tuple[str, int, int]:
+    def check_header(self, data: bytes, content_type: str | None, config: ExtractConfig) -> tuple[str, int, int, int]:
         """Every check an image allows before its pixels are decoded: declared type, format, the byte, pixel and side
         limits, and its network inputs (all scales, after ``resize``) against ``max_batch_pixels``. Returns
-        ``(media_type, width, height)`` of the header (bounded work: fit for the event loop)."""
+        ``(media_type, width, height)`` of the header and the network inputs' pixels (bounded work: fit for the
+        event loop)."""
         check_declared_type(content_type)
         kind, width, height = read_header(data, self.limits)
         check_input_budget(width, height, config.resize, self.settings.max_batch_pixels)
-        self._check_scales_budget(network_input_pixels(width, height, config.resize, config.scales), config)
-        return kind, width, height
+        pixels = network_input_pixels(width, height, config.resize, config.scales)
+        self._check_scales_budget(pixels, config)
+        return kind, width, height, pixels
 
     def decode_and_prepare(
-        self, data: bytes, content_type: str | None, config: ExtractConfig, header: tuple[str, int, int] | None = None
+        self,
+        data: bytes,
+        content_type: str | None,
+        config: ExtractConfig,
+        header: tuple[str, int, int, int] | None = None,
     ) -> pipeline.Prepared:
         """Worker-pool (or inference-thread) step: bytes -> pixels -> padded network input; ``header``: what
         :meth:`check_header` returned for these bytes (else it runs here)."""
-        kind, width, height = header or self.check_header(data, content_type, config)
+        kind, width, height, _ = header or self.check_header(data, content_type, config)
         return pipeline.prepare(self.model, decode_pixels(data, kind, width, height), config)
 
     def _check_scales_budget(self, pixels: int, config: ExtractConfig) -> None:
@@ -349,12 +355,12 @@ class Runtime:
     async def extract(
         self, data: bytes, content_type: str | None, config: ExtractConfig, deadline: float
     ) -> tuple[glfeat.Features, dict[str, float]]:
-        """One image: decode + prepare in the pool, then batch + predict. Returns numpy features and timings."""
+        """One image: decode + prepare (in the pool, or on the inference thread that runs it), batch + predict.
+        Returns numpy features and timings."""
         start = time.monotonic()
         if self.decode_on_inference:  # the header's checks on the event loop: every refusal before the queue
             header = self.check_header(data, content_type, config)
-            _, width, height = header
-            pixels = network_input_pixels(width, height, config.resize, config.scales)
+            _, width, height, pixels = header
             # grouped by network input size, as prepared images are (stored orientation: only the grouping differs)
             key = (ENCODED, pipeline.network_input_size(width, height, config.resize))
             done = await self.batcher.submit(EncodedImage(data, content_type, config, header), key, pixels, deadline)
