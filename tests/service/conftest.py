@@ -12,6 +12,7 @@ import sys
 import threading
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -126,6 +127,17 @@ def _by_position(f):
     # order of two keypoints with equal scores: compare the sets, sorted by position
     order = np.lexsort((np.round(f.keypoints[:, 1], 2), np.round(f.keypoints[:, 0], 2)))
     return f.keypoints[order], f.scores[order], f.descriptors[order].astype(np.float32)
+
+
+def post_all(client, bodies: list[bytes], query: str | list[str] = "") -> list:
+    """PNG ``bodies`` posted to ``/extract`` at once, one thread each (``query``: one for all, or one per body);
+    the responses in order."""
+    with ThreadPoolExecutor(len(bodies)) as pool:
+        futures = [
+            pool.submit(client.post, f"/extract{q}", content=b, headers={"content-type": "image/png"})
+            for b, q in zip(bodies, query if isinstance(query, list) else [query] * len(bodies), strict=True)
+        ]
+        return [f.result(timeout=WAIT_S) for f in futures]
 
 
 def assert_same_features(got, want, atol: float = 1e-4) -> None:

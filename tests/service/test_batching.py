@@ -14,16 +14,7 @@ from glfeat_contract import wire
 from glfeat_service import Settings
 from glfeat_service.batcher import Batcher, DeadlineExceeded, NotRunning, Overloaded
 
-from .conftest import WAIT_S, Gate, assert_same_features, encode, make_image, sample, seeded_model, serve
-
-
-def _post_all(client, bodies, query=""):
-    with ThreadPoolExecutor(len(bodies)) as pool:
-        futures = [
-            pool.submit(client.post, f"/extract{q}", content=b, headers={"content-type": "image/png"})
-            for b, q in zip(bodies, query if isinstance(query, list) else [query] * len(bodies), strict=True)
-        ]
-        return [f.result(timeout=WAIT_S) for f in futures]
+from .conftest import WAIT_S, Gate, assert_same_features, encode, make_image, post_all, sample, seeded_model, serve
 
 
 def test_concurrent_requests_are_batched_and_equal_single_extraction(model):
@@ -34,7 +25,7 @@ def test_concurrent_requests_are_batched_and_equal_single_extraction(model):
     # the batch closes when the 4th image arrives: the long delay only bounds the wait
     with serve(Settings(max_batch_size=4, max_delay_ms=10_000), model=model) as client:
         before = client.get("/metrics").text
-        responses = _post_all(client, [encode(im) for im in images], [f"?max_keypoints={k}" for k in limits])
+        responses = post_all(client, [encode(im) for im in images], [f"?max_keypoints={k}" for k in limits])
         after = client.get("/metrics").text
     assert [r.status_code for r in responses] == [200] * 4
     assert sample(after, "glfeat_batch_size_count") - sample(before, "glfeat_batch_size_count") == 1
@@ -47,7 +38,7 @@ def test_mixed_sizes_are_bucketed_by_padded_size(model):
     images = [make_image(160, 120, 1), make_image(96, 64, 2), make_image(150, 100, 3), make_image(90, 60, 4)]
     with serve(Settings(max_batch_size=4, max_delay_ms=10_000), model=model) as client:
         before = client.get("/metrics").text
-        responses = _post_all(client, [encode(im) for im in images])
+        responses = post_all(client, [encode(im) for im in images])
         after = client.get("/metrics").text
     # one gathered batch, two network calls: 160x128 (two images) and 96x64 (two images)
     assert sample(after, "glfeat_batch_size_count") - sample(before, "glfeat_batch_size_count") == 2
@@ -63,7 +54,7 @@ def test_pixel_budget_splits_batches(model):
     budget = 2 * 160 * 128  # two images per batch at most
     with serve(Settings(max_batch_size=8, max_delay_ms=200, max_batch_pixels=budget), model=model) as client:
         before = client.get("/metrics").text
-        responses = _post_all(client, [encode(im) for im in images])
+        responses = post_all(client, [encode(im) for im in images])
         after = client.get("/metrics").text
     assert all(r.status_code == 200 for r in responses)
     calls = sample(after, "glfeat_batch_size_count") - sample(before, "glfeat_batch_size_count")
@@ -78,7 +69,7 @@ def test_bad_request_does_not_fail_its_neighbours(model):
     good = [make_image(160, 120, i) for i in range(3)]
     bodies = [encode(good[0]), b"\x89PNG\r\n\x1a\nnot really a png", encode(good[1]), encode(good[2])]
     with serve(Settings(max_batch_size=4, max_delay_ms=50), model=model) as client:
-        responses = _post_all(client, bodies)
+        responses = post_all(client, bodies)
         assert client.get("/readyz").status_code == 200
     assert [r.status_code for r in responses] == [200, 400, 200, 200]
     for r, im in zip([responses[0], responses[2], responses[3]], good, strict=True):
@@ -294,7 +285,7 @@ def test_on_cpu_each_inference_worker_is_a_batcher_thread(model):
         runtime = client.app.state.runtime
         assert runtime.consumers == 2 and len(runtime.batcher._threads) == 2
         images = [make_image(160, 120, seed=s) for s in range(6)]
-        responses = _post_all(client, [encode(im) for im in images])
+        responses = post_all(client, [encode(im) for im in images])
         for image, r in zip(images, responses, strict=True):
             assert r.status_code == 200, r.text
             assert_same_features(wire.decode_extract(r.content), model.extract(image).numpy())

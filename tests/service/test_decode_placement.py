@@ -4,7 +4,6 @@ queue), with batched network calls in the worker pool; the answers are the same 
 from __future__ import annotations
 
 import threading
-from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
@@ -12,7 +11,7 @@ from glfeat.config import ExtractConfig
 from glfeat_contract import wire
 from glfeat_service import Settings, decode, pipeline, runtime
 
-from .conftest import WAIT_S, assert_same_features, encode, make_image, serve
+from .conftest import assert_same_features, encode, make_image, post_all, serve
 
 
 def _recording_decoder(monkeypatch) -> list[str]:
@@ -28,15 +27,6 @@ def _recording_decoder(monkeypatch) -> list[str]:
     return names
 
 
-def _post_all(client, bodies: list[bytes], query: str = ""):
-    with ThreadPoolExecutor(len(bodies)) as pool:
-        futures = [
-            pool.submit(client.post, f"/extract{query}", content=b, headers={"content-type": "image/png"})
-            for b in bodies
-        ]
-        return [f.result(timeout=WAIT_S) for f in futures]
-
-
 @pytest.mark.parametrize(
     ("settings", "thread"),
     [(Settings(inference_workers=2, max_delay_ms=1.0), "glfeat-inference"),  # the CPU default
@@ -48,7 +38,7 @@ def test_images_are_decoded_where_they_run_and_answered_alike(model, monkeypatch
     with serve(settings, model=model) as client:
         assert client.app.state.runtime.decode_on_inference is (thread == "glfeat-inference")
         names.clear()  # the warm-up's images are prepared in the pool
-        responses = _post_all(client, [encode(im) for im in images], "?max_keypoints=300")
+        responses = post_all(client, [encode(im) for im in images], "?max_keypoints=300")
     for image, r in zip(images, responses, strict=True):
         assert r.status_code == 200, r.text
         got = wire.decode_extract(r.content)
