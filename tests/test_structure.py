@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import subprocess
 import sys
 from pathlib import Path
 
@@ -82,6 +83,29 @@ def test_contract_imports_only_numpy_msgpack_and_the_standard_library():
     tops = set().union(*top_levels("glfeat_contract").values())
     third_party = {t for t in tops if t not in sys.stdlib_module_names and t != "glfeat_contract"}
     assert third_party <= {"numpy", "msgpack"}
+
+
+def test_import_and_key_commands_do_not_load_torch(tmp_path):
+    """``import glfeat`` and ``glfeat keys`` start in a fraction of a second: torch (seconds to import) is loaded
+    only by what runs the network, and the library's public names still resolve."""
+    keys_file = tmp_path / "api-keys"
+    code = (
+        "import sys, glfeat, glfeat_service\n"
+        "from glfeat.cli import main\n"
+        f"assert main(['keys', 'add', 'alice', '--file', {str(keys_file)!r}]) == 0\n"
+        f"assert main(['keys', 'list', '--file', {str(keys_file)!r}]) == 0\n"
+        "assert 'torch' not in sys.modules and 'fastapi' not in sys.modules, sorted(sys.modules)\n"
+        "assert glfeat.GLFeat.__name__ == 'GLFeat' and glfeat.match.mutual_nn_match and 'torch' in sys.modules\n"
+        "assert glfeat_service.Settings().port > 0\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.splitlines()[-1] == "alice"
+    assert keys_file.read_text().startswith("alice ")
+    with pytest.raises(AttributeError, match="no attribute 'Nope'"):
+        import glfeat
+
+        glfeat.Nope  # noqa: B018
 
 
 def test_no_import_cycle_among_the_service_modules():

@@ -4,7 +4,8 @@ checks of the access settings (:func:`check_startup`).
 The keys file holds one key per line, ``<key-id> <sha256-hex of the token>``; blank lines and lines starting with
 ``#`` are ignored. Key ids are 1 to 64 characters of ``[A-Za-z0-9._-]`` (``-`` alone is reserved for "no key"), each
 at most once. Tokens are never stored: a request's token is hashed with SHA-256 and compared with every stored hash
-in constant time (``hmac.compare_digest``, no early exit). ``glfeat keys add|list|revoke`` edit the file.
+in constant time (``hmac.compare_digest``, no early exit). :mod:`glfeat_service.keys` reads and parses the file;
+``glfeat keys add|list|revoke`` edit it.
 
 The file is read again on SIGHUP and when its inode, size or modification time change (looked at, at most once a
 second, by the next request); a file that cannot be read or parsed keeps the previous keys and logs an error.
@@ -26,98 +27,27 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import hashlib
 import hmac
 import ipaddress
 import logging
 import os
-import re
 import signal
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import error_response
+from .keys import ANONYMOUS, AccessConfigError, Key, KeysFileError, hash_token, read_keys
 from .settings import Settings
 
 log = logging.getLogger("glfeat.service")
 
-#: The key id of a request that presented no key (open paths, or no keys file).
-ANONYMOUS = "-"
-KEY_ID = re.compile(r"[A-Za-z0-9._-]{1,64}")
-_HEX_DIGEST = re.compile(r"[0-9a-fA-F]{64}")
 #: Shortest time between two looks at the keys file's status, in seconds.
 CHECK_INTERVAL_S = 1.0
 
 OPEN_PATHS = frozenset({"/healthz", "/readyz"})
 DOCS_PREFIXES = ("/docs", "/redoc", "/openapi.json", "/static")
 LOOPBACK_NAMES = frozenset({"localhost"})
-
-
-class AccessConfigError(ValueError):
-    """The access settings cannot work (bad keys file, bad rate limit, open access off loopback)."""
-
-
-class KeysFileError(AccessConfigError):
-    """The keys file cannot be read or parsed; the message names the file (and the line)."""
-
-
-@dataclass(frozen=True)
-class Key:
-    key_id: str
-    digest: bytes  # SHA-256 of the token
-
-
-def hash_token(token: str | bytes) -> bytes:
-    """The SHA-256 digest stored for ``token``."""
-    return hashlib.sha256(token.encode() if isinstance(token, str) else token).digest()
-
-
-def check_key_id(key_id: str) -> None:
-    """Raise ``ValueError`` unless ``key_id`` is a valid key id."""
-    if not KEY_ID.fullmatch(key_id) or key_id == ANONYMOUS:
-        raise ValueError(f"invalid key id {key_id!r}: use 1 to 64 characters of letters, digits, '.', '_' and '-'")
-
-
-def parse_keys(text: str, source: str) -> list[Key]:
-    """The keys of a keys file's text. Raises :class:`KeysFileError` naming ``source`` and the line."""
-    keys: list[Key] = []
-    ids: dict[str, int] = {}
-    digests: dict[bytes, str] = {}
-    for number, raw in enumerate(text.splitlines(), start=1):
-        line = raw.strip()
-        if not line or line.startswith("#"):
-            continue
-        where = f"{source}, line {number}"
-        fields = line.split()
-        if len(fields) != 2:
-            raise KeysFileError(f"{where}: expected '<key-id> <sha256-hex of the token>', got {len(fields)} field(s)")
-        key_id, hexdigest = fields
-        try:
-            check_key_id(key_id)
-        except ValueError as err:
-            raise KeysFileError(f"{where}: {err}") from None
-        if not _HEX_DIGEST.fullmatch(hexdigest):
-            raise KeysFileError(f"{where}: the hash of key {key_id!r} is not 64 hexadecimal digits (a SHA-256)")
-        if key_id in ids:
-            raise KeysFileError(f"{where}: key id {key_id!r} is already on line {ids[key_id]}")
-        digest = bytes.fromhex(hexdigest)
-        if digest in digests:
-            raise KeysFileError(f"{where}: key {key_id!r} has the same token as key {digests[digest]!r}")
-        ids[key_id] = number
-        digests[digest] = key_id
-        keys.append(Key(key_id, digest))
-    return keys
-
-
-def read_keys(path: str | os.PathLike) -> list[Key]:
-    """The keys of the keys file ``path`` (:class:`KeysFileError` when it cannot be read or parsed)."""
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as err:
-        raise KeysFileError(f"cannot read the API keys file {os.fspath(path)}: {err}") from None
-    return parse_keys(text, os.fspath(path))
 
 
 def _file_status(path: Path) -> tuple[int, int, int, int] | None:

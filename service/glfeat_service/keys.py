@@ -1,4 +1,5 @@
-"""``glfeat keys add|list|revoke``: edit the service's API keys file (see :mod:`glfeat_service.auth`).
+"""The service's API keys file (its format: :mod:`glfeat_service.auth`): reading and parsing it, and
+``glfeat keys add|list|revoke``, which edit it. Nothing here imports the app or torch, so the commands start at once.
 
 ``add`` prints the new key's token once on stdout (nothing else goes there, so ``TOKEN=$(glfeat keys add ...)``
 works) and appends ``KEY_ID <sha256-hex>`` to the file, which it creates with mode 0600. ``revoke`` rewrites the
@@ -13,14 +14,15 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import hashlib
 import os
+import re
 import secrets
 import stat
 import sys
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
-
-from .auth import KeysFileError, check_key_id, hash_token, parse_keys, read_keys
 
 try:
     import fcntl
@@ -28,6 +30,76 @@ except ImportError:  # not on Unix: no lock against a concurrent `glfeat keys`
     fcntl = None
 
 ENV = "GLFEAT_API_KEYS_FILE"
+
+#: The key id of a request that presented no key (open paths, or no keys file).
+ANONYMOUS = "-"
+KEY_ID = re.compile(r"[A-Za-z0-9._-]{1,64}")
+_HEX_DIGEST = re.compile(r"[0-9a-fA-F]{64}")
+
+
+class AccessConfigError(ValueError):
+    """The access settings cannot work (bad keys file, bad rate limit, open access off loopback)."""
+
+
+class KeysFileError(AccessConfigError):
+    """The keys file cannot be read or parsed; the message names the file (and the line)."""
+
+
+@dataclass(frozen=True)
+class Key:
+    key_id: str
+    digest: bytes  # SHA-256 of the token
+
+
+def hash_token(token: str | bytes) -> bytes:
+    """The SHA-256 digest stored for ``token``."""
+    return hashlib.sha256(token.encode() if isinstance(token, str) else token).digest()
+
+
+def check_key_id(key_id: str) -> None:
+    """Raise ``ValueError`` unless ``key_id`` is a valid key id."""
+    if not KEY_ID.fullmatch(key_id) or key_id == ANONYMOUS:
+        raise ValueError(f"invalid key id {key_id!r}: use 1 to 64 characters of letters, digits, '.', '_' and '-'")
+
+
+def parse_keys(text: str, source: str) -> list[Key]:
+    """The keys of a keys file's text. Raises :class:`KeysFileError` naming ``source`` and the line."""
+    keys: list[Key] = []
+    ids: dict[str, int] = {}
+    digests: dict[bytes, str] = {}
+    for number, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        where = f"{source}, line {number}"
+        fields = line.split()
+        if len(fields) != 2:
+            raise KeysFileError(f"{where}: expected '<key-id> <sha256-hex of the token>', got {len(fields)} field(s)")
+        key_id, hexdigest = fields
+        try:
+            check_key_id(key_id)
+        except ValueError as err:
+            raise KeysFileError(f"{where}: {err}") from None
+        if not _HEX_DIGEST.fullmatch(hexdigest):
+            raise KeysFileError(f"{where}: the hash of key {key_id!r} is not 64 hexadecimal digits (a SHA-256)")
+        if key_id in ids:
+            raise KeysFileError(f"{where}: key id {key_id!r} is already on line {ids[key_id]}")
+        digest = bytes.fromhex(hexdigest)
+        if digest in digests:
+            raise KeysFileError(f"{where}: key {key_id!r} has the same token as key {digests[digest]!r}")
+        ids[key_id] = number
+        digests[digest] = key_id
+        keys.append(Key(key_id, digest))
+    return keys
+
+
+def read_keys(path: str | os.PathLike) -> list[Key]:
+    """The keys of the keys file ``path`` (:class:`KeysFileError` when it cannot be read or parsed)."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise KeysFileError(f"cannot read the API keys file {os.fspath(path)}: {err}") from None
+    return parse_keys(text, os.fspath(path))
 
 
 class UsageError(Exception):

@@ -30,6 +30,7 @@ REPO = Path(__file__).resolve().parents[2]
 DOCKER = REPO / "docker"
 yaml = pytest.importorskip("yaml", reason="PyYAML is needed to read the compose, Prometheus and Kubernetes files")
 auth = pytest.importorskip("glfeat_service.auth", reason="the service's API keys (glfeat_service.auth)")
+keyfile = pytest.importorskip("glfeat_service.keys", reason="the service's API keys file (glfeat_service.keys)")
 
 DOCKERFILE = DOCKER / "Dockerfile"
 COMPOSE_FILE = REPO / "docker-compose.yml"
@@ -801,11 +802,11 @@ def test_compose_header_makes_the_secret_files(compose_bin, tmp_path):
     result = run_pasted(commands, tmp_path)
     assert result.returncode == 0, result.stderr
     keys_file, token_file = (tmp_path / SECRET_FILES[s] for s in (KEYS_SECRET, TOKEN_SECRET))
-    keys = {k.key_id: k.digest for k in auth.read_keys(keys_file)}
+    keys = {k.key_id: k.digest for k in keyfile.read_keys(keys_file)}
     assert "prometheus" in keys and len(keys) >= 2, "Prometheus's key and at least one client key"
     token = token_file.read_text()
     assert token.strip() and token.count("\n") == 1, "the token alone on one line"
-    assert keys["prometheus"] == auth.hash_token(token.strip())
+    assert keys["prometheus"] == keyfile.hash_token(token.strip())
     assert token.strip() not in keys_file.read_text(), "the keys file holds hashes only"
     for path in (keys_file, token_file):
         assert (path.stat().st_mode & 0o777) == 0o644, f"{path.name}: readable by uid 10001 and nobody"
@@ -983,7 +984,7 @@ def test_kubernetes_api_keys():
     assert placeholder["kind"] == "Secret" and placeholder["apiVersion"] == "v1"
     name = placeholder["metadata"]["name"]
     (data_key,) = placeholder["stringData"]
-    assert auth.parse_keys(placeholder["stringData"][data_key], "secret.yaml") == [], "a placeholder: no key"
+    assert keyfile.parse_keys(placeholder["stringData"][data_key], "secret.yaml") == [], "a placeholder: no key"
 
     pod = docs["Deployment"]["spec"]["template"]["spec"]
     (container,) = pod["containers"]

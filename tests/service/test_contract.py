@@ -17,7 +17,7 @@ import pytest
 
 from glfeat_contract import wire
 from glfeat_service import Settings, create_app
-from glfeat_service.auth import hash_token
+from glfeat_service.keys import hash_token
 from glfeat_service.openapi import Error, Readiness
 
 from .conftest import WAIT_S, Gate, TestClient, encode, make_image, seeded_model, serve
