@@ -67,12 +67,13 @@ def retain_freed_memory(
     return bool(ok_trim) and bool(ok_mmap) and bool(ok_arenas)
 
 
-def retain_unless_disabled() -> bool:
-    """What the commands call at start-up: :func:`retain_freed_memory` unless ``GLFEAT_RETAIN_FREED_MEMORY`` is
-    ``0`` / ``false`` / ``no`` / ``off``. Returns whether it was applied."""
-    if os.environ.get("GLFEAT_RETAIN_FREED_MEMORY", "1").strip().lower() in {"0", "false", "no", "off"}:
-        return False
-    return retain_freed_memory()
+def retain_unless_disabled(enabled: bool | None = None) -> bool:
+    """What the commands and loading call at start-up: :func:`retain_freed_memory` when ``enabled``; ``None``
+    (default): unless ``GLFEAT_RETAIN_FREED_MEMORY`` is ``0`` / ``false`` / ``no`` / ``off``. Returns whether it was
+    applied."""
+    if enabled is None:
+        enabled = os.environ.get("GLFEAT_RETAIN_FREED_MEMORY", "1").strip().lower() not in {"0", "false", "no", "off"}
+    return retain_freed_memory() if enabled else False
 
 
 def _glibc():

@@ -126,6 +126,7 @@ class GLFeat(GLFeatNet):
         backend: str = "torch",
         onnx_path: str | Path | None = None,
         providers: Sequence[str | tuple[str, dict]] | None = None,
+        retain_freed_memory: bool | None = None,
     ) -> GLFeat:
         """Load shipped or local weights strictly.
 
@@ -134,12 +135,14 @@ class GLFeat(GLFeatNet):
                 them) or of an ALIKE-N state dict (loaded with GEM off).
             device: defaults to CUDA when available, else CPU. On the CPU, loading also keeps freed heap memory
                 in the process for the next image (:func:`glfeat.allocator.retain_freed_memory`, process-wide;
-                ``GLFEAT_RETAIN_FREED_MEMORY=0`` leaves glibc's defaults).
+                see ``retain_freed_memory``).
             backend: what computes the four fusion levels: ``torch``, or ``onnxruntime`` (float32, the ``onnx``
                 extra; see :func:`glfeat.onnx.use_onnxruntime`). Detection and description are the same code.
             onnx_path: with ``onnxruntime``, the exported file of these weights (exported there when missing);
                 default: a file in the user cache (:func:`glfeat.onnx.cached_export`).
             providers: with ``onnxruntime``, its execution providers (default ``["CPUExecutionProvider"]``).
+            retain_freed_memory: on the CPU, keep freed heap memory (above); ``False`` leaves glibc's defaults;
+                ``None`` (default): unless ``GLFEAT_RETAIN_FREED_MEMORY=0``.
 
         Raises:
             WeightsNotFoundError: unknown name or missing file.
@@ -156,7 +159,7 @@ class GLFeat(GLFeatNet):
         path = _resolve_weights(weights)
         device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         if device.type == "cpu":  # before anything allocates: threads started from here on share one warm heap
-            retain_unless_disabled()
+            retain_unless_disabled(retain_freed_memory)
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
         if isinstance(ckpt, dict) and ckpt.get("format") == CHECKPOINT_FORMAT:
             model = cls(GLFeatConfig(**{**ckpt["config"], "channels": tuple(ckpt["config"]["channels"])}))

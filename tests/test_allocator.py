@@ -161,3 +161,25 @@ def test_environment_turns_the_commands_call_off(monkeypatch, value):
 def test_environment_default_is_on(monkeypatch):
     monkeypatch.delenv("GLFEAT_RETAIN_FREED_MEMORY", raising=False)
     assert allocator.retain_unless_disabled() is True
+
+
+@needs_glibc
+def test_an_explicit_switch_wins_over_the_environment(monkeypatch):
+    monkeypatch.setenv("GLFEAT_RETAIN_FREED_MEMORY", "0")
+    assert allocator.retain_unless_disabled(True) is True
+    monkeypatch.setenv("GLFEAT_RETAIN_FREED_MEMORY", "1")
+    assert allocator.retain_unless_disabled(False) is False
+
+
+@pytest.mark.parametrize("setting", [True, False])
+def test_the_service_setting_reaches_loading(monkeypatch, setting):
+    """``--no-retain-freed-memory`` is passed to ``GLFeat.from_pretrained``, whatever the environment says."""
+    pytest.importorskip("glfeat_service")
+    from glfeat_service.runtime import load_model
+    from glfeat_service.settings import Settings
+
+    calls = []
+    monkeypatch.setattr(allocator, "retain_freed_memory", lambda **kwargs: calls.append(kwargs) or True)
+    monkeypatch.setenv("GLFEAT_RETAIN_FREED_MEMORY", "0" if setting else "1")
+    load_model(Settings(device="cpu", retain_freed_memory=setting))
+    assert calls == ([{}] if setting else [])

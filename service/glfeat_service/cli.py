@@ -9,7 +9,6 @@ import argparse
 import asyncio
 import gc
 import logging
-import os
 import signal
 import sys
 import types
@@ -180,8 +179,6 @@ def serve(settings: Settings) -> int:
 
     # first, before anything allocates: every thread started from here on shares one heap that keeps freed memory
     retained = settings.retain_freed_memory and retain_freed_memory()
-    if not settings.retain_freed_memory:  # the library's own switch, which GLFeat.from_pretrained reads
-        os.environ["GLFEAT_RETAIN_FREED_MEMORY"] = "0"
     try:
         check_device(settings.device)  # a device torch cannot use: one line, before anything else is said or loaded
     except DeviceError as err:

@@ -76,7 +76,9 @@ def load_model(settings: Settings) -> glfeat.GLFeat:
     onnxruntime = settings.backend == "onnxruntime"
     device = settings.device or ("cuda" if torch.cuda.is_available() and not onnxruntime else "cpu")
     try:
-        model = glfeat.GLFeat.from_pretrained(settings.weights, device=device)
+        model = glfeat.GLFeat.from_pretrained(
+            settings.weights, device=device, retain_freed_memory=settings.retain_freed_memory
+        )
     except glfeat.WeightsNotFoundError as err:
         if not (settings.weights == "default" and settings.allow_random_weights):
             raise StartupError(
