@@ -8,30 +8,28 @@ other = model.extract(cv2.cvtColor(cv2.imread("b.jpg"), cv2.COLOR_BGR2RGB)).nump
 feats.keypoints, feats.scores, feats.descriptors   # (N, 2) x/y pixels, (N,), (N, 128) unit norm
 matches, similarity = glfeat.match.mutual_nn_match(feats.descriptors, other.descriptors)
 
-The names below are imported on first use (PEP 562), so ``import glfeat`` and the commands that do not run the
-network (``glfeat --help``, ``glfeat keys``) do not load torch.
+The names below are imported on first use (``lazy_loader``), so ``import glfeat`` and the commands that do not run
+the network (``glfeat keys``) do not load torch.
 """
 
 from __future__ import annotations
 
-import importlib
 from typing import TYPE_CHECKING
+
+import lazy_loader
 
 __version__ = "0.1.0"
 
-#: public name -> the module that defines it (``match`` is the module itself)
-_SOURCES = {
-    "PRESETS": ".config",
-    "ExtractConfig": ".config",
-    "GLFeatConfig": ".config",
-    "preset": ".config",
-    "Features": ".features",
-    "GLFeat": ".model",
-    "WeightsNotFoundError": ".model",
-    "GLFeatNet": ".network",
-    "count_parameters": ".network",
-    "match": ".match",
-}
+__getattr__, __dir__, _ = lazy_loader.attach(
+    __name__,
+    submodules=["match"],
+    submod_attrs={
+        "config": ["PRESETS", "ExtractConfig", "GLFeatConfig", "preset"],
+        "features": ["Features"],
+        "model": ["GLFeat", "WeightsNotFoundError"],
+        "network": ["GLFeatNet", "count_parameters"],
+    },
+)
 
 __all__ = [
     "PRESETS",
@@ -47,24 +45,9 @@ __all__ = [
     "preset",
 ]
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # what the names above are, for type checkers and editors
     from . import match
     from .config import PRESETS, ExtractConfig, GLFeatConfig, preset
     from .features import Features
     from .model import GLFeat, WeightsNotFoundError
     from .network import GLFeatNet, count_parameters
-
-
-def __getattr__(name: str):
-    try:
-        source = _SOURCES[name]
-    except KeyError:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
-    module = importlib.import_module(source, __name__)
-    value = module if name == "match" else getattr(module, name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *_SOURCES})

@@ -102,7 +102,7 @@ def test_import_and_key_commands_do_not_load_torch(tmp_path):
     assert result.returncode == 0, result.stderr
     assert result.stdout.splitlines()[-1] == "alice"
     assert keys_file.read_text().startswith("alice ")
-    with pytest.raises(AttributeError, match="no attribute 'Nope'"):
+    with pytest.raises(AttributeError, match="Nope"):
         import glfeat
 
         glfeat.Nope  # noqa: B018
