@@ -49,6 +49,7 @@ from shared_paths import add_path_flags  # noqa: E402
 import glfeat  # noqa: E402
 from glfeat.data import alike_n_checkpoint  # noqa: E402
 from glfeat.in_process import decode  # noqa: E402
+from glfeat.threads import torch_threads  # noqa: E402
 
 
 def load_images(data: Path, count: int, size=(640, 480)) -> list[np.ndarray]:
@@ -93,25 +94,20 @@ def in_process(
     ``duration`` s, with
     ``workers`` threads sharing each batch and ``threads`` torch threads (process-wide, restored after)."""
 
-    before = torch.get_num_threads()
-    torch.set_num_threads(threads or before)
-    try:
+    with torch_threads(threads or torch.get_num_threads()):
         done, start, cpu = 0, time.perf_counter(), time.process_time()
         while time.perf_counter() - start < duration and done < max_images:
             chunk = [images[(done + i) % len(images)] for i in range(batch_size)]
             model.extract_batch(chunk, batch_size=network_batch or batch_size, workers=workers)
             done += batch_size
         return done, time.perf_counter() - start, time.process_time() - cpu
-    finally:
-        torch.set_num_threads(before)
 
 
 def in_process_from_jpeg(model, bodies: list[bytes], duration: float, max_images: int, workers: int):
     """Images done and seconds of ``workers`` threads each decoding a JPEG of ``bodies`` and extracting its features
     (``glfeat.in_process.decode`` then ``extract``, one torch thread per worker), for about ``duration`` s: what a
     program holding the same files as the HTTP clients does without the service."""
-    before, threads = torch.get_num_threads(), model.cpu_threads
-    torch.set_num_threads(1)
+    threads = model.cpu_threads
     model.cpu_threads = 1  # each worker one torch thread, as the service's inference workers
     counter = itertools.count()
 
@@ -126,13 +122,13 @@ def in_process_from_jpeg(model, bodies: list[bytes], duration: float, max_images
         return done
 
     try:
-        start = time.perf_counter()
-        stop_at = start + duration
-        with ThreadPoolExecutor(workers) as pool:
-            done = sum(pool.map(lambda _: worker(), range(workers)))
-        return done, time.perf_counter() - start
+        with torch_threads(1):
+            start = time.perf_counter()
+            stop_at = start + duration
+            with ThreadPoolExecutor(workers) as pool:
+                done = sum(pool.map(lambda _: worker(), range(workers)))
+            return done, time.perf_counter() - start
     finally:
-        torch.set_num_threads(before)
         model.cpu_threads = threads
 
 
