@@ -539,10 +539,12 @@ def test_build_context_installs_the_four_distributions_and_the_weights(tmp_path)
     assert (context / "glfeat" / "weights" / "glfeat.pth").is_file()
     out = tmp_path / "wheels"
     projects = [str(context / d.project) for d in DISTRIBUTIONS]
+    # the build backend of this environment (the files a wheel holds are the projects' own configuration)
     result = subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out), *projects],
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(out), *projects],
         capture_output=True, text=True, timeout=600, check=False,
     )  # fmt: skip
+    assert "Warning" not in result.stderr, result.stderr[-3000:]  # e.g. a deprecated pyproject field
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     wheels = {}
     for dist in DISTRIBUTIONS:
