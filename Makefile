@@ -44,7 +44,8 @@ bench: $(STAMP)
 	$(BIN)/python bench/extract_speed.py $(ARGS)
 
 # On a machine with a CUDA device: equality, throughput, the served figures and memory in one run (about 6 minutes);
-# writes gpu-check/gpu_check.json and gpu-check/gpu_check.md.
+# writes gpu-check/gpu_check.json and gpu-check/gpu_check.md. Where torch is installed but no .venv can be made (no
+# package index), bench/gpu_check_device.sh runs it with the wheels bench/device_wheels.py saved (docs/development.md).
 gpu-check: $(STAMP)
 	$(BIN)/python bench/gpu_check.py --out gpu-check $(ARGS)
 

@@ -171,16 +171,16 @@ def cpu_seconds(server_pid: int, busiest: int = 2):
     out["server_busiest"] = sum(used[:busiest])
 
 
-def Server(weights: str | None, device: str, threads: int | None, **flags):
+def Server(weights: str | None, device: str, threads: int | None, ready_timeout: float = 180.0, **flags):
     """``python -m glfeat_service`` on a free loopback port (:func:`local_service.local_service`) with ``flags`` as
-    its command-line options, until the block ends."""
+    its command-line options, until the block ends (``SystemExit`` when not ready within ``ready_timeout`` s)."""
     args = ["--device", device, "--log-level", "warning"]
     args += ["--weights", weights] if weights else ["--allow-random-weights"]
     if threads:
         args += ["--torch-threads", str(threads)]
     for k, v in flags.items():
         args += [f"--{k.replace('_', '-')}", str(v)]
-    return local_service(*args, ready_timeout=180)
+    return local_service(*args, ready_timeout=ready_timeout)
 
 
 class LoadGenerator:

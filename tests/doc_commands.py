@@ -211,6 +211,16 @@ def _pip(args: list[str]) -> str:
     return f"paths {paths} exist"
 
 
+def _shell(args: list[str]) -> str:
+    """``sh SCRIPT [ARGS]``: a script of the checkout that the shell parses (``sh -n``: read, not run)."""
+    if not args or not (REPO / args[0]).is_file():
+        raise ValueError(f"sh: no script {args[:1]} in the checkout")
+    result = subprocess.run(["sh", "-n", str(REPO / args[0])], capture_output=True, text=True, check=False)
+    if result.returncode != 0:
+        raise ValueError(f"sh -n {args[0]}: {result.stderr.strip()}")
+    return f"{args[0]} parses"
+
+
 def check(argv: list[str]) -> str:
     missing = [a for a in argv if a.startswith(CHECKED_PREFIXES) and not (REPO / a).exists()]
     if missing:
@@ -227,6 +237,8 @@ def check(argv: list[str]) -> str:
         return _docker(args)
     if name == "pip":
         return _pip(args)
+    if name == "sh":
+        return _shell(args)
     raise ValueError(f"no checker for {prog!r}: run the block for real or make it read-only")
 
 

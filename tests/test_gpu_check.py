@@ -34,6 +34,29 @@ def test_a_failed_step_is_recorded_and_the_table_lists_every_figure():
     assert "| ok / a | 1.5 |" in table and "| ok / b / c | 2 |" in table and "broken / error" in table
 
 
+def test_a_step_that_exits_is_recorded_and_what_came_before_is_written(tmp_path):
+    """A server that never gets ready ends its step with ``SystemExit``: the check records it and goes on, and the
+    files on disk already hold every step so far."""
+
+    def no_server():
+        raise SystemExit("the service exited before it was ready")
+
+    results = {"device_name": "test"}
+    gpu_check.step(results, "first", lambda: {"x": 1.0}, out=tmp_path)
+    gpu_check.step(results, "served", no_server, out=tmp_path)
+    written = json.loads((tmp_path / "gpu_check.json").read_text())
+    assert written["first"] == {"x": 1.0} and written["served"]["error"].startswith("SystemExit: the service exited")
+    assert "served / error" in (tmp_path / "gpu_check.md").read_text()
+
+
+def test_figures_the_budget_no_longer_fits_are_skipped(alike_model, graffiti):
+    budget = gpu_check.Budget(60.0)
+    budget.reserve_s = 59.0  # what later steps need leaves no time for these figures
+    out = gpu_check.in_process(alike_model, graffiti, [1, 2], 1.0, False, budget)
+    assert set(out) == {"640x480 b1", "640x480 b2", "1024x768 b1", "1024x768 b2"}
+    assert set(out.values()) == {"skipped: budget"}
+
+
 @pytest.mark.slow
 def test_the_whole_check_runs_on_the_cpu(tmp_path, data_dir):
     cmd = [sys.executable, str(ROOT / "bench" / "gpu_check.py"), "--device", "cpu", "--quick"]
