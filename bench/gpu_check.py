@@ -250,7 +250,12 @@ def onnx_cuda(model: glfeat.GLFeat, image: np.ndarray, seconds: float) -> dict:
     while time.perf_counter() - start < seconds or n < 3:
         ort.extract_prepared(prepared, batch_size=8)
         n += 1
-    return {"vs_torch_float32": compare(ref, got), "640x480 b8 images_per_s": n * 8 / (time.perf_counter() - start)}
+    return {
+        "vs_torch_float32": compare(ref, got),
+        "640x480 b8 images_per_s": n * 8 / (time.perf_counter() - start),
+        # what the session runs on: onnxruntime falls back to the CPU provider with only a warning
+        "session_providers": ort.onnx_levels.session.get_providers(),
+    }
 
 
 # ---------------------------------------------------------------------------------------------------- report
