@@ -33,6 +33,7 @@ import time
 import traceback
 from pathlib import Path
 
+import httpx
 import numpy as np
 import torch
 
@@ -208,16 +209,17 @@ def served(device: str, weights: str | None, bodies: list[bytes], clients: int, 
         before = batch_counts(server.url)
         merged = loader.load(server.url, bodies, clients, seconds, 1_000_000)
         after = batch_counts(server.url)
+        info = httpx.get(server.url + "/info", timeout=10).json()
     out = summary([merged], clients)
     images, batches = after[0] - before[0], after[1] - before[1]
     out["mean_batch_size"] = images / batches if batches else math.nan
+    # what bounds the figure besides the device: the worker threads that decode and encode, and the batch limits
+    out["server_batching"] = info.get("batching", {})
     return out
 
 
 def batch_counts(url: str) -> tuple[float, float]:
     """(images, batches) so far, from the batch-size histogram of ``/metrics``."""
-    import httpx
-
     text = httpx.get(url + "/metrics", timeout=10).text
     values = {}
     for line in text.splitlines():
