@@ -8,6 +8,11 @@ image is queued as it is: the inference thread that runs it decodes, prepares an
 program extracting its own files on one thread per core would. The decoded pixels go straight from the decoder into
 the network on the same core, the queue holds encoded bytes instead of float network inputs, and an image takes two
 thread hand-offs fewer.
+
+The event loop and the inference threads share the interpreter lock, which a torch operation gives up while it
+computes and takes back when it returns (and, for some operations, in between). The service shortens the interval
+after which a thread running Python must hand the lock to a waiting one (``switch_interval_us``, 20 µs against
+Python's 5 ms), so that an inference thread waits microseconds for the loop's Python, not the rest of a request.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import contextvars
 import functools
 import logging
 import os
+import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -151,6 +157,7 @@ class Runtime:
         self.decode_on_inference = False  # see the module docstring
         self.torch_threads = 0
         self._threads_before = 0
+        self._switch_interval_before: float | None = None
         self.precision = settings.precision  # resolved on the model's device in setup
 
     # ----------------------------------------------------------------------------------------------- lifecycle
@@ -174,6 +181,9 @@ class Runtime:
             self.consumers = self.inference_workers
             # each thread one image per network call: it decodes its own images (see the module docstring)
             self.decode_on_inference = self.network_batch_size == 1
+        # process-wide like the torch threads: set here, restored at shutdown
+        self._switch_interval_before = sys.getswitchinterval()
+        sys.setswitchinterval(s.switch_interval_us / 1e6)
         threads = s.torch_threads or max(1, cores // self.inference_workers)
         torch.set_num_threads(threads)  # applies to every thread's first parallel region from now on
         self.model.cpu_threads = threads  # each extraction call on the CPU runs with these
@@ -242,6 +252,8 @@ class Runtime:
             self.pool.shutdown(wait=True, cancel_futures=True)
         if self._threads_before:
             torch.set_num_threads(self._threads_before)
+        if self._switch_interval_before is not None:
+            sys.setswitchinterval(self._switch_interval_before)
 
     @property
     def ready(self) -> bool:

@@ -79,6 +79,14 @@ class Settings(BaseSettings):
         description="niceness added to the inference and decode threads (Linux), so that the event loop, which "
         "answers cheap requests and refusals, gets the CPU first when all cores are busy (0: unchanged)",
     )
+    switch_interval_us: float = Field(
+        20.0,
+        ge=1.0,
+        le=1_000_000.0,
+        description="longest time a thread running Python keeps the interpreter lock while another thread waits for "
+        "it (sys.setswitchinterval, in microseconds; Python's default is 5000): short, so that an inference thread "
+        "coming back from a torch operation does not wait for the event loop's Python to finish a request",
+    )
     max_match_queue: int = Field(
         8, ge=1, description="most feature-set /match requests admitted at once (CPU work, apart from the images)"
     )
