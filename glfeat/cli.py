@@ -112,8 +112,7 @@ def main(argv: list[str] | None = None) -> int:
 
         return train_main(argv[1:]) or 0
 
-    from .config import PRESETS
-    from .onnx import DEFAULT_OPSET
+    from .config import DEFAULT_OPSET, PRESETS
 
     ap = argparse.ArgumentParser(prog="glfeat", description="GLFeat local features")
     sub = ap.add_subparsers(dest="command", required=True)

@@ -13,6 +13,10 @@ from dataclasses import dataclass
 from glfeat_contract.options import PRESETS as PRESET_OPTIONS
 from glfeat_contract.options import ExtractOptions, OptionError, check_all, preset_options
 
+#: ONNX opset of ``glfeat export onnx`` (:mod:`glfeat.onnx`, which needs torch; this module does not): 17 runs on
+#: ONNX Runtime >= 1.14 and TensorRT >= 8.6.
+DEFAULT_OPSET = 17
+
 PRECISIONS = ("auto", "float32", "float16", "bfloat16")
 
 

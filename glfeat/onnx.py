@@ -34,6 +34,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from .config import DEFAULT_OPSET
 from .fused import _weights_key
 from .network import GLFeatNet
 
@@ -53,8 +54,6 @@ __all__ = [
 
 #: Backends of :meth:`glfeat.GLFeat.from_pretrained`: which runtime computes the four fusion levels.
 BACKENDS = ("torch", "onnxruntime")
-#: ONNX opset of the export: 17 runs on ONNX Runtime >= 1.14 and TensorRT >= 8.6.
-DEFAULT_OPSET = 17
 INPUT_NAME = "image"
 OUTPUT_NAMES = ("level1", "level2", "level3", "level4")
 #: The symbolic sizes of each output: (batch, height, width) at strides 1, 2, 8 and 32.

@@ -86,21 +86,26 @@ def test_contract_imports_only_numpy_msgpack_and_the_standard_library():
 
 
 def test_import_and_key_commands_do_not_load_torch(tmp_path):
-    """``import glfeat`` and ``glfeat keys`` start in a fraction of a second: torch (seconds to import) is loaded
-    only by what runs the network, and the library's public names still resolve."""
+    """``import glfeat``, ``glfeat keys`` and ``glfeat --help`` start in a fraction of a second: torch (seconds to
+    import) is loaded only by what runs the network, and the library's public names still resolve."""
     keys_file = tmp_path / "api-keys"
     code = (
         "import sys, glfeat, glfeat_service\n"
         "from glfeat.cli import main\n"
         f"assert main(['keys', 'add', 'alice', '--file', {str(keys_file)!r}]) == 0\n"
         f"assert main(['keys', 'list', '--file', {str(keys_file)!r}]) == 0\n"
+        "for argv in (['--help'], ['extract', '--help'], ['export', 'onnx', '--help']):\n"
+        "    try:\n"
+        "        main(argv)\n"
+        "    except SystemExit as exit:\n"
+        "        assert exit.code == 0, argv\n"
         "assert 'torch' not in sys.modules and 'fastapi' not in sys.modules, sorted(sys.modules)\n"
         "assert glfeat.GLFeat.__name__ == 'GLFeat' and glfeat.match.mutual_nn_match and 'torch' in sys.modules\n"
         "assert glfeat_service.Settings().port > 0\n"
     )
     result = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
-    assert result.stdout.splitlines()[-1] == "alice"
+    assert "alice" in result.stdout.splitlines() and "--opset" in result.stdout
     assert keys_file.read_text().startswith("alice ")
     with pytest.raises(AttributeError, match="Nope"):
         import glfeat
