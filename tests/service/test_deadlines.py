@@ -107,9 +107,14 @@ def test_a_job_that_cannot_finish_in_time_gets_504_without_running():
     assert calls == [["small"], ["small"], ["next"]]  # the big one never reached the network
 
 
+# A 36 MP image (the batch budget raised to hold it) against a 1 s deadline: seconds of work at the speed the warm-up
+# measures on any CPU this runs on, while a small image takes milliseconds.
+LARGE_IMAGE_SETTINGS = Settings(max_batch_size=2, max_delay_ms=0, request_timeout_s=1.0, max_batch_pixels=40_000_000)
+
+
 def test_a_large_image_gets_504_at_once_and_the_next_small_one_200(model):
-    settings = Settings(max_batch_size=2, max_delay_ms=0, request_timeout_s=3.0)  # warm-up measures the speed
-    big = encode(np.full((3072, 4096, 3), 90, np.uint8))  # 12.6 MP: far beyond 3 s at the measured speed
+    settings = LARGE_IMAGE_SETTINGS  # the warm-up measures the speed
+    big = encode(np.full((6000, 6000, 3), 90, np.uint8))
     small = encode(make_image(128, 96))
     with serve(settings, model=model) as client:
         batcher = client.app.state.runtime.batcher
@@ -125,8 +130,8 @@ def test_a_large_image_gets_504_at_once_and_the_next_small_one_200(model):
 
 
 def test_right_after_the_warm_up_a_large_image_gets_504_without_running(model):
-    settings = Settings(max_batch_size=2, max_delay_ms=0, request_timeout_s=3.0)
-    big = encode(np.full((3072, 4096, 3), 90, np.uint8))
+    settings = LARGE_IMAGE_SETTINGS
+    big = encode(np.full((6000, 6000, 3), 90, np.uint8))
     with serve(settings, model=model) as client:
         batcher = client.app.state.runtime.batcher
         calls = batcher.network_calls
