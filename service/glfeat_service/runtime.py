@@ -106,6 +106,15 @@ def load_model(settings: Settings) -> glfeat.GLFeat:
     return model
 
 
+def default_decode_workers(device_type: str, cores: int) -> int:
+    """Worker-pool threads when ``decode_workers`` is unset: 2 on CPU, where the inference threads decode their own
+    images and the pool only encodes and matches; on CUDA, where the pool decodes and prepares every image the device
+    runs, one per core less one for the event loop, 2 to 16."""
+    if device_type != "cuda":
+        return 2
+    return max(2, min(16, cores - 1))
+
+
 def lower_thread_priority(nice: int) -> None:
     """Add ``nice`` to the calling thread's niceness (Linux: per thread; threads it starts inherit it). Elsewhere, or
     when not permitted, nothing changes."""
@@ -152,6 +161,7 @@ class Runtime:
         self.draining = False  # stopping: /readyz answers 503 while requests are still served
         self.model_info: dict[str, Any] = {}
         self.inference_workers = 1
+        self.decode_workers = 0  # threads of the worker pool, resolved in setup
         self.network_batch_size: int | None = None
         self.consumers = 1  # inference threads of the batcher
         self.decode_on_inference = False  # see the module docstring
@@ -198,7 +208,8 @@ class Runtime:
              "wire_version": str(wire.WIRE_VERSION)}
         )  # fmt: skip
         init = functools.partial(lower_thread_priority, s.worker_nice)
-        self.pool = ThreadPoolExecutor(s.decode_workers, thread_name_prefix="glfeat-worker", initializer=init)
+        self.decode_workers = s.decode_workers or default_decode_workers(self.model.device.type, cores)
+        self.pool = ThreadPoolExecutor(self.decode_workers, thread_name_prefix="glfeat-worker", initializer=init)
         self.batcher = Batcher(
             self._predict,
             max_batch_size=s.max_batch_size,

@@ -69,8 +69,13 @@ class Settings(BaseSettings):
     max_delay_ms: float = Field(5.0, ge=0.0, le=10_000.0, description="longest wait for more images after the first")
     max_batch_pixels: int = Field(16_000_000, ge=1, description="most network-input pixels (padded) in one batch")
     max_queue: int = Field(64, ge=1, description="most images admitted at once (decoding, queued or running)")
-    decode_workers: int = Field(
-        2, ge=1, le=64, description="threads that encode and match, and decode where inference threads do not (CUDA)"
+    decode_workers: int | None = Field(
+        None,
+        ge=1,
+        le=64,
+        description="threads that encode and match, and decode and prepare where the inference threads do not "
+        "(default: 2 on CPU, where the inference threads decode their own images; on CUDA, where these threads "
+        "decode every image the device runs, one per core less one for the event loop, 2 to 16)",
     )
     worker_nice: int = Field(
         10,

@@ -12,6 +12,7 @@ import glfeat
 from glfeat import match as gmatch
 from glfeat_contract import wire
 from glfeat_service import Settings
+from glfeat_service.runtime import default_decode_workers
 
 from .conftest import assert_same_features, decoded, encode, make_image, sample, serve
 
@@ -37,8 +38,17 @@ def test_health_ready_info(client, model):
     assert info["model"]["weights"] == "random" and info["model"]["version"] == glfeat.__version__
     assert info["device"] == "cpu" and info["precision"] == model.resolve_precision("auto")
     assert info["batching"]["max_batch_size"] == 8 and info["batching"]["max_delay_ms"] == 2.0
+    assert info["batching"]["decode_workers"] == client.app.state.runtime.pool._max_workers == 2  # CPU default
     assert info["wire_version"] == wire.WIRE_VERSION
     assert set(info["presets"]) == set(glfeat.PRESETS)
+
+
+@pytest.mark.parametrize(
+    ("device", "cores", "workers"), [("cpu", 2, 2), ("cpu", 64, 2), ("cuda", 2, 2), ("cuda", 8, 7), ("cuda", 64, 16)]
+)
+def test_default_decode_workers_follow_the_device(device, cores, workers):
+    # on CUDA the pool decodes every image the device runs: one thread per core beside the event loop's
+    assert default_decode_workers(device, cores) == workers
 
 
 def test_openapi_and_docs(client):

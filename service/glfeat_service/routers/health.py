@@ -66,7 +66,7 @@ async def info(runtime: RuntimeDep) -> dict:
             "max_delay_ms": s.max_delay_ms,
             "max_batch_pixels": s.max_batch_pixels,
             "max_queue": s.max_queue,
-            "decode_workers": s.decode_workers,
+            "decode_workers": runtime.decode_workers,
             "inference_workers": runtime.inference_workers,
             "network_batch_size": runtime.network_batch_size,
             "torch_threads": runtime.torch_threads,
