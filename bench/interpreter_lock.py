@@ -82,16 +82,16 @@ def main() -> int:
     model = glfeat.GLFeat.from_pretrained(weights if weights.is_file() else "default")
     bodies = [jpeg(image) for image in load_images(args.data, 16)]
     before = sys.getswitchinterval()
-    modes = ["alone", *(f"python, {us:g} µs" for us in args.intervals), "lock-free"]
+    # name -> (the neighbour's burst or None, the switch interval in µs or None for the process's own)
+    modes: dict[str, tuple] = {"alone": (None, None)}
+    modes.update({f"python, {us:g} µs": (burst_python, us) for us in args.intervals})
+    modes["lock-free"] = (burst_lock_free, None)
     rates: dict[str, list[float]] = {mode: [] for mode in modes}
 
-    def measure(mode: str) -> float:
-        neighbour = None
-        if mode.startswith("python"):
-            sys.setswitchinterval(float(mode.split(", ")[1].split()[0]) / 1e6)
-            neighbour = Neighbour(burst_python, args.burst_ms / 1e3, args.period_ms / 1e3)
-        elif mode == "lock-free":
-            neighbour = Neighbour(burst_lock_free, args.burst_ms / 1e3, args.period_ms / 1e3)
+    def measure(burst, interval_us: float | None) -> float:
+        if interval_us is not None:
+            sys.setswitchinterval(interval_us / 1e6)
+        neighbour = Neighbour(burst, args.burst_ms / 1e3, args.period_ms / 1e3) if burst is not None else None
         try:
             done, seconds = in_process_from_jpeg(model, bodies, args.window, 1_000_000, args.workers)
         finally:
@@ -102,8 +102,8 @@ def main() -> int:
 
     in_process_from_jpeg(model, bodies, 2.0, 1_000_000, args.workers)  # warm: allocator, speed estimates
     for r in range(args.rounds):
-        for mode in modes:
-            rates[mode].append(measure(mode))
+        for mode, (burst, interval_us) in modes.items():
+            rates[mode].append(measure(burst, interval_us))
         print(f"round {r + 1}/{args.rounds}: " + ", ".join(f"{m} {rates[m][-1]:.2f}" for m in modes), flush=True)
     alone = sum(rates["alone"])
     print(f"neighbour: {args.burst_ms:g} ms every {args.period_ms:g} ms; {args.workers} workers, one torch thread each")
