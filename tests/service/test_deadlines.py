@@ -112,9 +112,13 @@ def test_a_job_that_cannot_finish_in_time_gets_504_without_running():
 LARGE_IMAGE_SETTINGS = Settings(max_batch_size=2, max_delay_ms=0, request_timeout_s=1.0, max_batch_pixels=40_000_000)
 
 
-def test_a_large_image_gets_504_at_once_and_the_next_small_one_200(model):
+@pytest.fixture(scope="module")
+def big() -> bytes:
+    return encode(np.full((6000, 6000, 3), 90, np.uint8))
+
+
+def test_a_large_image_gets_504_at_once_and_the_next_small_one_200(model, big):
     settings = LARGE_IMAGE_SETTINGS  # the warm-up measures the speed
-    big = encode(np.full((6000, 6000, 3), 90, np.uint8))
     small = encode(make_image(128, 96))
     with serve(settings, model=model) as client:
         batcher = client.app.state.runtime.batcher
@@ -129,9 +133,8 @@ def test_a_large_image_gets_504_at_once_and_the_next_small_one_200(model):
         assert batcher.admitted == 0
 
 
-def test_right_after_the_warm_up_a_large_image_gets_504_without_running(model):
+def test_right_after_the_warm_up_a_large_image_gets_504_without_running(model, big):
     settings = LARGE_IMAGE_SETTINGS
-    big = encode(np.full((6000, 6000, 3), 90, np.uint8))
     with serve(settings, model=model) as client:
         batcher = client.app.state.runtime.batcher
         calls = batcher.network_calls
