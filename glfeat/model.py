@@ -162,9 +162,7 @@ class GLFeat(GLFeatNet):
             retain_unless_disabled(retain_freed_memory)
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
         if isinstance(ckpt, dict) and ckpt.get("format") == CHECKPOINT_FORMAT:
-            model = cls(GLFeatConfig(**{**ckpt["config"], "channels": tuple(ckpt["config"]["channels"])}))
-            model.load_state_dict(ckpt["state_dict"], strict=True)
-            model.weights_name = str(ckpt.get("name", Path(path).stem))
+            model = cls.from_checkpoint({"name": Path(path).stem, **ckpt})
         elif isinstance(ckpt, dict) and "convhead2.weight" in ckpt:
             model = cls.from_alike_state_dict(ckpt)
         else:
@@ -187,6 +185,14 @@ class GLFeat(GLFeatNet):
         own.update({ours: state_dict[theirs] for theirs, ours in mapping.items()})
         model.load_state_dict(own, strict=True)
         model.weights_name = "alike-n" if not gem else "alike-n+gem-init"
+        return model
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: dict) -> GLFeat:
+        """The model of a checkpoint dict as :meth:`checkpoint` makes it (strict loading; on the CPU)."""
+        model = cls(GLFeatConfig(**{**ckpt["config"], "channels": tuple(ckpt["config"]["channels"])}))
+        model.load_state_dict(ckpt["state_dict"], strict=True)
+        model.weights_name = str(ckpt["name"])
         return model
 
     def checkpoint(self, name: str, **meta) -> dict:
