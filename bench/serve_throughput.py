@@ -7,9 +7,9 @@
 3. the same load with ``--max-batch-size 1`` (batching off); ratio of 2. to 3.;
 4. p50/p95/p99 latency at 1, 4 and 16 concurrent clients (batching on);
 5. response bytes per image: msgpack float32, msgpack float16 descriptors, JSON;
-6. CPU seconds of the server process (its inference threads apart) and of the load generator during 2., per image
-   and in cores, beside the in-process CPU per image of 1. with workers, and the cores the whole machine left idle
-   (idle, I/O wait and steal);
+6. CPU seconds of the server (its process and its inference processes; its inference workers apart) and of the load
+   generator during 2., per image and in cores, beside the in-process CPU per image of 1. with workers, and the cores
+   the whole machine left idle (idle, I/O wait and steal);
 7. the ratio of the best HTTP rate to the best in-process rate (modes of 1. and 8.) of each round and their median
    (the machine's speed drifts between rounds; within a round the windows are seconds apart);
 8. in-process from the same JPEG bytes the clients send: one worker per core decoding and extracting one image at a
@@ -139,12 +139,21 @@ def process_cpu_seconds(pid: int | str) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def thread_cpu_seconds(pid: int) -> dict[int, float]:
-    """User + system CPU seconds of each thread of process ``pid`` so far (Linux ``/proc``)."""
+def thread_cpu_seconds(pid: int) -> dict[str, float]:
+    """User + system CPU seconds so far of each thread of process ``pid`` and of its child processes (the inference
+    processes), keyed ``"pid/task/tid"`` (Linux ``/proc``)."""
+    pids = [pid]
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            with contextlib.suppress(FileNotFoundError, ProcessLookupError):
+                if int(Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    pids.append(int(entry))
     out = {}
-    for tid in os.listdir(f"/proc/{pid}/task"):
-        with contextlib.suppress(FileNotFoundError):  # a thread that ended meanwhile
-            out[int(tid)] = process_cpu_seconds(f"{pid}/task/{tid}")
+    for p in pids:
+        with contextlib.suppress(FileNotFoundError):
+            for tid in os.listdir(f"/proc/{p}/task"):
+                with contextlib.suppress(FileNotFoundError):  # a thread that ended meanwhile
+                    out[f"{p}/task/{tid}"] = process_cpu_seconds(f"{p}/task/{tid}")
     return out
 
 
@@ -158,16 +167,17 @@ def machine_idle_seconds() -> float:
 
 @contextlib.contextmanager
 def cpu_seconds(server_pid: int, busiest: int = 2):
-    """CPU seconds of the server process and of the machine left idle over the block, and the block's wall time;
-    ``server_busiest``: the CPU seconds of the server's ``busiest`` threads (its inference workers under load)."""
+    """CPU seconds of the server (its process and its inference processes) and of the machine left idle over the
+    block, and the block's wall time; ``server_busiest``: the CPU seconds of the server's ``busiest`` threads (its
+    inference workers under load)."""
     out: dict[str, float] = {}
     threads = thread_cpu_seconds(server_pid)
-    server, idle, wall = process_cpu_seconds(server_pid), machine_idle_seconds(), time.perf_counter()
+    idle, wall = machine_idle_seconds(), time.perf_counter()
     yield out
-    out["server"] = process_cpu_seconds(server_pid) - server
+    used = sorted((t - threads.get(tid, 0.0) for tid, t in thread_cpu_seconds(server_pid).items()), reverse=True)
     out["idle"] = machine_idle_seconds() - idle
     out["wall"] = time.perf_counter() - wall
-    used = sorted((t - threads.get(tid, 0.0) for tid, t in thread_cpu_seconds(server_pid).items()), reverse=True)
+    out["server"] = sum(used)
     out["server_busiest"] = sum(used[:busiest])
 
 
@@ -364,7 +374,7 @@ def main(argv: list[str] | None = None) -> int:
         c, own = figures["http_batching_on_cpu"], figures["in_process_extract_batch_workers_ms_cpu_per_image"]
         print(
             f"CPU per image: in-process {cores} workers {own:.1f} ms; server {c['ms_per_image_server']:.1f} ms = "
-            f"inference threads {c['ms_per_image_server_inference_threads']:.1f} + other threads "
+            f"inference workers {c['ms_per_image_server_inference_threads']:.1f} + other threads "
             f"{c['ms_per_image_server_other_threads']:.1f}"
         )
         figures["latency"] = {str(args.clients): on}

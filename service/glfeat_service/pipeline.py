@@ -8,6 +8,8 @@ run per image with that image's own options.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 import glfeat
@@ -17,7 +19,7 @@ from glfeat.features import Features
 from glfeat.in_process import wire_result as to_result  # noqa: F401 (the lifecycle's last step)
 from glfeat.model import PreparedImage
 
-from .decode import prepare_image
+from .decode import ImageError, decode_pixels, prepare_image
 
 #: One image validated, resized and on the model's device (``key``: its padded size, ``pixels``: padded pixels).
 Prepared = PreparedImage
@@ -46,3 +48,19 @@ def predict(
     """
     out = model.extract_prepared(items, workers=workers, batch_size=network_batch_size, output_device="cpu")
     return [f.numpy() for f in out]
+
+
+def decode_and_predict(
+    model: glfeat.GLFeat, data: bytes, header: tuple[str, int, int, int], config: ExtractConfig
+) -> tuple[Features, float] | ImageError:
+    """One encoded image on this thread: decode (``header``: what ``Runtime.check_header`` returned for ``data``),
+    prepare and extract. Returns its features and the seconds decoding and preparing took, or the
+    :class:`~glfeat_service.decode.ImageError` that refuses it."""
+    start = time.monotonic()
+    kind, width, height, _ = header
+    try:
+        prepared = prepare(model, decode_pixels(data, kind, width, height), config)
+    except ImageError as err:
+        return err
+    decode_s = time.monotonic() - start
+    return predict(model, [prepared], 1, 1)[0], decode_s

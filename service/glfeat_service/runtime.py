@@ -9,6 +9,11 @@ program extracting its own files on one thread per core would. The decoded pixel
 the network on the same core, the queue holds encoded bytes instead of float network inputs, and an image takes two
 thread hand-offs fewer.
 
+On that CPU default each inference thread hands its images to a process of its own
+(:mod:`glfeat_service.processes`, ``inference_processes``), which decodes, prepares and extracts them with the same
+code: there the network never waits for the HTTP side's Python. With ``inference_processes`` off the threads run
+them in the server process.
+
 The event loop and the inference threads share the interpreter lock, which a torch operation gives up while it
 computes and takes back when it returns (and, for some operations, in between). The service shortens the interval
 after which a thread running Python must hand the lock to a waiting one (``switch_interval_us``, 20 µs against
@@ -37,7 +42,7 @@ import glfeat
 from glfeat.config import ExtractConfig
 from glfeat_contract import wire
 
-from . import pipeline
+from . import pipeline, processes
 from .auth import KeyStore
 from .batcher import Batcher, DeadlineExceeded, NotRunning, Overloaded, Slots
 from .decode import (
@@ -51,6 +56,7 @@ from .decode import (
 )
 from .errors import ServiceError
 from .metrics import Metrics
+from .processes import InferenceProcess
 from .quota import Quota
 from .settings import Settings
 
@@ -165,6 +171,10 @@ class Runtime:
         self.network_batch_size: int | None = None
         self.consumers = 1  # inference threads of the batcher
         self.decode_on_inference = False  # see the module docstring
+        self.processes: list[InferenceProcess] = []  # one per inference thread where they run the images
+        self._bound = threading.local()  # the process of each inference thread
+        self._bind_lock = threading.Lock()
+        self._next_process = 0
         self.torch_threads = 0
         self._threads_before = 0
         self._switch_interval_before: float | None = None
@@ -203,6 +213,8 @@ class Runtime:
         except ValueError as err:
             raise StartupError(str(err)) from None
         self.model_info = {"name": "glfeat", "weights": self.model.weights_name, "version": glfeat.__version__}
+        if self.decode_on_inference and s.inference_processes and self.model.backend == "torch" and processes.AVAILABLE:
+            self._start_processes(threads)
         self.metrics.model_info.info(
             {**self.model_info, "device": str(self.model.device), "precision": self.precision,
              "wire_version": str(wire.WIRE_VERSION)}
@@ -225,9 +237,39 @@ class Runtime:
         self.batcher.start()
         self.state = "warming up"
 
+    def _start_processes(self, threads: int) -> None:
+        """Start one inference process per inference thread (:meth:`warm_up` waits for them)."""
+        s = self.settings
+        checkpoint = self.model.checkpoint(self.model.weights_name)
+        for _ in range(self.consumers):
+            process = InferenceProcess(
+                checkpoint,
+                max_keypoints=s.max_keypoints_limit,
+                precision=self.precision,
+                threads=threads,
+                nice=s.worker_nice,
+                retain_freed_memory=s.retain_freed_memory,
+                log_level=s.log_level,
+                log_format=s.log_format,
+            )
+            self.processes.append(process)
+            process.start()
+
+    def _process_of_this_thread(self) -> InferenceProcess:
+        process = getattr(self._bound, "process", None)
+        if process is None:
+            with self._bind_lock:
+                process = self.processes[self._next_process % len(self.processes)]
+                self._next_process += 1
+            self._bound.process = process
+        return process
+
     async def warm_up(self) -> None:
-        """Two full batches through the whole batching path (prepare, queue, predict); then ready."""
+        """Wait for the inference processes, then two full batches through the whole batching path (prepare, queue,
+        predict); then ready."""
         try:
+            for process in self.processes:  # each has loaded the model and warmed up on its own
+                await asyncio.to_thread(process.wait_ready)
             if self.settings.warmup:
                 rng = np.random.default_rng(0)
                 image = rng.integers(0, 256, (*WARMUP_SIZE, 3), dtype=np.uint8)
@@ -259,6 +301,8 @@ class Runtime:
         self.metrics.ready.set(0)
         if self.batcher is not None:
             self.batcher.stop(timeout_s=self.settings.request_timeout_s)
+        for process in self.processes:
+            process.close()
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
         if self._threads_before:
@@ -320,16 +364,12 @@ class Runtime:
                 f"max_batch_pixels={self.settings.max_batch_pixels}; ask for a smaller resize or fewer scales",
             )
 
-    def _decode_and_predict(self, item: EncodedImage) -> tuple[glfeat.Features, float] | ImageError:
-        """Inference-thread step of an :class:`EncodedImage`: its features and the seconds its decoding took, or the
-        error that refuses it (its job fails alone)."""
-        start = time.monotonic()
-        try:
-            prepared = self.decode_and_prepare(item.data, item.content_type, item.config, item.header)
-        except ImageError as err:
-            return err
-        decode_s = time.monotonic() - start
-        return pipeline.predict(self.model, [prepared], 1, 1)[0], decode_s
+    def _decode_and_predict(self, item: EncodedImage) -> tuple[glfeat.Features, float] | Exception:
+        """Inference-thread step of an :class:`EncodedImage` (in this thread's process, if any): its features and
+        the seconds its decoding took, or the error that refuses it (its job fails alone)."""
+        if self.processes:
+            return self._process_of_this_thread().run(item.data, item.config, item.header)
+        return pipeline.decode_and_predict(self.model, item.data, item.header, item.config)
 
     def _predict(self, items: list[pipeline.Prepared] | list[EncodedImage]):
         if isinstance(items[0], EncodedImage):  # a group holds one key: all encoded or all prepared

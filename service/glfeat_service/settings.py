@@ -57,6 +57,12 @@ class Settings(BaseSettings):
         "per core, each with one torch thread, gathering and running its own batches: small convolutions scale "
         "poorly across intra-op threads)",
     )
+    inference_processes: bool = Field(
+        True,
+        description="on CPU (torch backend, one image per network call), each inference worker decodes and extracts "
+        "in a process of its own, so that it never waits for the HTTP side's Python (the interpreter lock); false: "
+        "in threads of the server process",
+    )
     warmup: bool = Field(True, description="run one warm-up pass before /readyz turns ready")
     retain_freed_memory: bool = Field(
         True,

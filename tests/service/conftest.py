@@ -164,11 +164,24 @@ def wait_ready(client, timeout_s: float = WAIT_S) -> None:
 
 
 @contextlib.contextmanager
-def serve(settings: Settings | None = None, model: glfeat.GLFeat | None = None, ready: bool = True):
-    """An in-process app with its lifespan running, as a TestClient; waits for readiness unless ``ready=False``."""
+def serve(
+    settings: Settings | None = None,
+    model: glfeat.GLFeat | None = None,
+    ready: bool = True,
+    raise_server_exceptions=True,
+):
+    """An in-process app with its lifespan running, as a TestClient; waits for readiness unless ``ready=False``.
+    ``raise_server_exceptions=False``: a fault of the service is the 500 a client gets.
+
+    Inference runs in threads of the test process (``inference_processes=False``) unless ``settings`` sets it: these
+    tests hold and count the model's network calls in this process (:class:`Gate`), and a test app starts in
+    milliseconds instead of seconds. ``test_processes.py`` tests the inference processes, and the tests that run
+    ``python -m glfeat_service`` use them by default."""
     settings = settings or Settings(max_delay_ms=2.0)
+    if "inference_processes" not in settings.model_fields_set:
+        settings = settings.model_copy(update={"inference_processes": False})
     app = create_app(settings, model=model if model is not None else seeded_model())
-    with TestClient(app) as client:
+    with TestClient(app, raise_server_exceptions=raise_server_exceptions) as client:
         if ready:
             wait_ready(client)
         yield client

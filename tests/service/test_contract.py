@@ -268,7 +268,7 @@ def test_a_fault_of_the_service_is_a_json_500_without_internals():
         raise RuntimeError("secret internals at 0x7f0000000000 in /work/main/glfeat/model.py")
 
     model.__dict__["_levels"] = broken
-    app = create_app(Settings(max_delay_ms=0.0, warmup=False), model=model)
+    app = create_app(Settings(inference_processes=False, max_delay_ms=0.0, warmup=False), model=model)
     with TestClient(app, raise_server_exceptions=False) as c:
         r = c.post("/extract", content=encode(make_image(96, 64)), headers=PNG)
     assert r.status_code == 500 and r.json()["detail"] == "internal server error"

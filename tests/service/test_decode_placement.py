@@ -23,7 +23,8 @@ def _recording_decoder(monkeypatch) -> list[str]:
         names.append(threading.current_thread().name)
         return decode_pixels(*args, **kwargs)
 
-    monkeypatch.setattr(runtime, "decode_pixels", recording)
+    monkeypatch.setattr(runtime, "decode_pixels", recording)  # the worker pool's step
+    monkeypatch.setattr(pipeline, "decode_pixels", recording)  # the inference thread's step
     return names
 
 

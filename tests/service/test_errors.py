@@ -260,7 +260,7 @@ def test_no_5xx_was_counted(client):
 def test_readyz_before_and_after_warm_up():
     model = seeded_model()
     gate = Gate(model)
-    app = create_app(Settings(max_delay_ms=1.0), model=model)
+    app = create_app(Settings(inference_processes=False, max_delay_ms=1.0), model=model)
     try:
         before_start = TestClient(app)  # no lifespan yet: nothing loaded
         assert before_start.get("/readyz").status_code == 503
@@ -343,7 +343,7 @@ def test_invalid_settings_are_refused(capsys):
 def test_shutdown_lets_in_flight_requests_finish():
     model = seeded_model()
     gate = Gate(model)
-    app = create_app(Settings(max_delay_ms=0.0, max_batch_size=1, warmup=False), model=model)
+    app = create_app(Settings(inference_processes=False, max_delay_ms=0.0, max_batch_size=1, warmup=False), model=model)
     try:
         with ThreadPoolExecutor(1) as pool:
             client = TestClient(app)

@@ -32,7 +32,14 @@ def _raw_bytes(ctx, value):
 
 # small limits keep every generated request cheap; max_delay 0: fuzzed requests arrive one at a time
 APP = create_app(
-    Settings(max_delay_ms=0.0, max_bytes=256_000, max_pixels=300_000, max_keypoints_limit=500, max_match_features=500),
+    Settings(
+        inference_processes=False,
+        max_delay_ms=0.0,
+        max_bytes=256_000,
+        max_pixels=300_000,
+        max_keypoints_limit=500,
+        max_match_features=500,
+    ),
     model=seeded_model(),
 )
 schema = schemathesis.openapi.from_asgi("/openapi.json", APP)

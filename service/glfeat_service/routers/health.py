@@ -68,6 +68,7 @@ async def info(runtime: RuntimeDep) -> dict:
             "max_queue": s.max_queue,
             "decode_workers": runtime.decode_workers,
             "inference_workers": runtime.inference_workers,
+            "inference_processes": len(runtime.processes),
             "network_batch_size": runtime.network_batch_size,
             "torch_threads": runtime.torch_threads,
         },
