@@ -126,7 +126,6 @@ services:
     environment:
       <<: *glfeat-env
       GLFEAT_DEVICE: cpu
-      GLFEAT_TORCH_THREADS: ${GLFEAT_CPU_THREADS:-4}
       GLFEAT_MAX_BATCH_SIZE: ${GLFEAT_CPU_MAX_BATCH_SIZE:-4}
     ports:
       - "${GLFEAT_CPU_HOST_PORT:-8001}:8000"

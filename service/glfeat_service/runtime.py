@@ -26,12 +26,14 @@ import asyncio
 import contextvars
 import functools
 import logging
+import math
 import os
 import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -121,6 +123,36 @@ def default_decode_workers(device_type: str, cores: int) -> int:
     return max(2, min(16, cores - 1))
 
 
+def available_cores(cgroup: str = "/sys/fs/cgroup") -> int:
+    """The CPUs this process may use: its affinity mask, capped by a cgroup CPU quota (a container's ``--cpus``,
+    Kubernetes' CPU limit) rounded up; at least 1. ``cgroup``: where the cgroup file system is mounted."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    quota = cgroup_cpu_quota(cgroup)
+    if quota is not None:
+        cores = min(cores, math.ceil(quota))
+    return max(1, cores)
+
+
+def cgroup_cpu_quota(cgroup: str = "/sys/fs/cgroup") -> float | None:
+    """CPUs per period the process's cgroup allows (cgroup v2 ``cpu.max``, else v1 ``cpu.cfs_quota_us`` /
+    ``cpu.cfs_period_us``); None without a quota or a readable file."""
+    root = Path(cgroup)
+    try:
+        quota, period = (root / "cpu.max").read_text().split()[:2]
+        return None if quota == "max" else int(quota) / int(period)
+    except (OSError, ValueError):
+        pass
+    try:
+        quota = int((root / "cpu" / "cpu.cfs_quota_us").read_text())
+        period = int((root / "cpu" / "cpu.cfs_period_us").read_text())
+    except (OSError, ValueError):
+        return None
+    return quota / period if quota > 0 and period > 0 else None
+
+
 def lower_thread_priority(nice: int) -> None:
     """Add ``nice`` to the calling thread's niceness (Linux: per thread; threads it starts inherit it). Elsewhere, or
     when not permitted, nothing changes."""
@@ -189,7 +221,9 @@ class Runtime:
         self.model.eval()
         # process-wide torch threads: set here (not at import), restored at shutdown
         self._threads_before = torch.get_num_threads()
-        cores = self._threads_before
+        # torch's count (OMP_NUM_THREADS, or the machine's cores), within what the process may use (a container's
+        # CPU limit): each CPU inference worker is a process with one torch thread
+        cores = min(self._threads_before, available_cores())
         if self.model.device.type == "cuda":
             self.inference_workers = s.inference_workers or 1
             self.network_batch_size = s.network_batch_size or s.max_batch_size

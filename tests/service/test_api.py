@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import io
+import math
+import os
 
 import numpy as np
 import pytest
@@ -12,7 +14,7 @@ import glfeat
 from glfeat import match as gmatch
 from glfeat_contract import wire
 from glfeat_service import Settings
-from glfeat_service.runtime import default_decode_workers
+from glfeat_service.runtime import available_cores, cgroup_cpu_quota, default_decode_workers
 
 from .conftest import assert_same_features, decoded, encode, make_image, sample, serve
 
@@ -49,6 +51,26 @@ def test_health_ready_info(client, model):
 def test_default_decode_workers_follow_the_device(device, cores, workers):
     # on CUDA the pool decodes every image the device runs: one thread per core beside the event loop's
     assert default_decode_workers(device, cores) == workers
+
+
+@pytest.mark.parametrize(
+    ("files", "quota"),
+    [
+        ({"cpu.max": "max 100000\n"}, None),
+        ({"cpu.max": "150000 100000\n"}, 1.5),
+        ({"cpu/cpu.cfs_quota_us": "-1\n", "cpu/cpu.cfs_period_us": "100000\n"}, None),
+        ({"cpu/cpu.cfs_quota_us": "200000\n", "cpu/cpu.cfs_period_us": "100000\n"}, 2.0),
+        ({}, None),
+    ],
+)
+def test_a_container_cpu_limit_caps_the_cores_the_service_uses(tmp_path, files, quota):
+    """``docker run --cpus 1.5`` (cgroup v2) or a v1 quota: the inference workers follow the limit, not the host."""
+    for name, text in files.items():
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text(text)
+    assert cgroup_cpu_quota(str(tmp_path)) == quota
+    affinity = len(os.sched_getaffinity(0))
+    assert available_cores(str(tmp_path)) == (min(affinity, math.ceil(quota)) if quota else affinity)
 
 
 def test_openapi_and_docs(client):
