@@ -70,7 +70,8 @@ class InferenceProcess:
         max_keypoints: most keypoints of one result (the server's ``max_keypoints_limit``).
         precision: the server's resolved precision (the warm-up's).
         threads: torch intra-op threads of the process.
-        nice: niceness added to the process (Linux), as for the inference threads.
+        nice: niceness added to the server's (Linux), as for the inference threads; a replacement started from a
+            lowered inference thread gets the same.
         retain_freed_memory: see :mod:`glfeat.allocator`.
         log_level, log_format: the server's logging (:func:`glfeat_service.logs.configure`).
     """
@@ -89,7 +90,8 @@ class InferenceProcess:
     ) -> None:
         self.dim = int(checkpoint["config"]["descriptor_dim"])
         self.max_keypoints = max_keypoints
-        self._args = (checkpoint, precision, threads, nice, retain_freed_memory, log_level, log_format)
+        niceness = min(os.getpriority(os.PRIO_PROCESS, os.getpid()) + nice, 19) if hasattr(os, "getpriority") else 0
+        self._args = (checkpoint, precision, threads, niceness, retain_freed_memory, log_level, log_format)
         self._keypoints_at, self._scores_at, size = _layout(max_keypoints, self.dim)
         self._size = size
         self._fd = os.memfd_create("glfeat-features", os.MFD_CLOEXEC)
@@ -195,10 +197,12 @@ class InferenceProcess:
                 self._process.join(timeout_s)
             self._kill()
             self._block.close()
-            os.close(self._fd)
+            if self._fd >= 0:
+                os.close(self._fd)
+                self._fd = -1
 
 
-def _main(conn, block_size: int, max_keypoints: int, checkpoint: dict, precision: str, threads: int, nice: int,
+def _main(conn, block_size: int, max_keypoints: int, checkpoint: dict, precision: str, threads: int, niceness: int,
           retain: bool, log_level: str, log_format: str) -> None:  # fmt: skip
     """The inference process: load the model, warm up, then decode, prepare and extract images until the pipe
     closes or ``None`` arrives."""
@@ -212,8 +216,9 @@ def _main(conn, block_size: int, max_keypoints: int, checkpoint: dict, precision
             from glfeat.allocator import retain_freed_memory
 
             retain_freed_memory()
-        if nice > 0 and hasattr(os, "nice"):
-            os.nice(nice)
+        if hasattr(os, "setpriority"):
+            with contextlib.suppress(OSError):  # below the inherited niceness needs a privilege: keep that one
+                os.setpriority(os.PRIO_PROCESS, 0, niceness)
         import torch
 
         import glfeat

@@ -147,6 +147,20 @@ def test_an_image_during_which_two_processes_die_fails_alone(client):
     assert features(client.post("/extract", content=encode(make_image(160, 120)), headers=PNG)).image_size == (160, 120)
 
 
+def niceness(pid: int) -> int:
+    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[16])
+
+
+def test_the_processes_run_at_the_inference_threads_priority_replacements_too(client):
+    process = client.app.state.runtime.processes[0]
+    server = os.getpriority(os.PRIO_PROCESS, os.getpid())
+    assert niceness(process.pid) == min(server + 10, 19)  # worker_nice's default
+    old = process.pid
+    os.kill(old, signal.SIGKILL)  # replaced from the (lowered) inference thread
+    assert features(client.post("/extract", content=encode(make_image(96, 64)), headers=PNG)).image_size == (96, 64)
+    assert process.pid != old and niceness(process.pid) == min(server + 10, 19)
+
+
 def test_interrupts_reach_the_server_not_the_processes(client):
     """Ctrl-C signals the whole process group; the server drains and closes its processes itself."""
     process = client.app.state.runtime.processes[0]
