@@ -7,9 +7,9 @@ sending ``--extract`` ``/extract`` requests (real photos of ``--data``, 640x480 
 * statuses: every status seen, with counts (only 200 and 503 are expected under overload);
 * wrong results: a 200 ``/extract`` whose features differ from that image's reference (its first answer, checked
   bit for bit: batching must not change results), a ``/match`` whose matches differ from its reference;
-* the server's RSS after the warm-up (one sequential round for the references, then ``--warmup`` requests with the
-  soak's own mix and concurrency, so that the allocator has reached its working set) and after the soak, and their
-  ratio: growth over the soak is what a leak would show;
+* the server's RSS (its process and its inference processes) after the warm-up (one sequential round for the
+  references, then ``--warmup`` requests with the soak's own mix and concurrency, so that the allocator has reached
+  its working set) and after the soak, and their ratio: growth over the soak is what a leak would show;
 * throughput and latency percentiles of the 200s.
 
     .venv/bin/python bench/soak.py                                  # 64 clients, 2000 /extract + 300 /match
@@ -21,6 +21,7 @@ Every loop is bounded by the request counts and ``--max-seconds``; only loopback
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -52,10 +53,25 @@ def free_port() -> int:
 
 
 def rss_kib(pid: int) -> int:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1])
-    raise RuntimeError("no VmRSS")
+    """Resident KiB of process ``pid`` and its child processes (the service's inference processes)."""
+    pids = [pid] + [
+        int(entry) for entry in os.listdir("/proc")
+        if entry.isdigit() and _parent(int(entry)) == pid
+    ]  # fmt: skip
+    total = 0
+    for p in pids:
+        with contextlib.suppress(FileNotFoundError):
+            for line in Path(f"/proc/{p}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1])
+    return total
+
+
+def _parent(pid: int) -> int | None:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (FileNotFoundError, ProcessLookupError, ValueError):
+        return None
 
 
 def photos(data: Path, count: int) -> list[bytes]:

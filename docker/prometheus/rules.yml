@@ -92,6 +92,16 @@ groups:
             A replica went down or left service discovery (a stopped container leaves DNS, so it never shows as
             up == 0). Resolves by itself an hour after an intended scale-down.
 
+      - alert: GLFeatInferenceProcessRestarted
+        expr: increase(glfeat_inference_process_restarts[15m]) > 0
+        labels:
+          severity: warning
+        annotations:
+          summary: "An inference process of GLFeat replica {{ $labels.instance }} died and was replaced"
+          description: >-
+            A CPU inference process was killed (often by the kernel's out-of-memory killer: see the container's
+            memory limit) and replaced; its image was run again on the replacement. Read the replica's log.
+
       - alert: GLFeatNotReady
         expr: glfeat_ready == 0
         for: 5m

@@ -84,6 +84,11 @@ class Metrics:
             "Images answered 504 without running: past or estimated past their deadline, or abandoned",
             registry=r,
         )
+        self.process_restarts = Gauge(
+            "glfeat_inference_process_restarts",
+            "Inference processes started to replace one that died, since the server started",
+            registry=r,
+        )
         self.drain_rate = Gauge(
             "glfeat_drain_images_per_second", "Images answered by the network per second, recent window", registry=r
         )
@@ -121,6 +126,10 @@ class Metrics:
             self.device_memory.labels("allocated").set_function(lambda: torch.cuda.memory_allocated(device))
             self.device_memory.labels("reserved").set_function(lambda: torch.cuda.memory_reserved(device))
             self.device_memory.labels("max_allocated").set_function(lambda: torch.cuda.max_memory_allocated(device))
+
+    def bind_processes(self, processes) -> None:
+        """Count the replacements of the inference processes (:class:`glfeat_service.processes.InferenceProcess`)."""
+        self.process_restarts.set_function(lambda: sum(max(0, p.started - 1) for p in processes))
 
     def observe_batch(self, size: int, inference_s: float, queue_waits_s: list[float]) -> None:
         """Called by the batcher on the inference thread after each network call."""

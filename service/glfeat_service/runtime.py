@@ -268,6 +268,7 @@ class Runtime:
             consumers=self.consumers,
         )
         self.metrics.bind(self.batcher, self.model.device, self.match_slots)
+        self.metrics.bind_processes(self.processes)
         self.batcher.start()
         self.state = "warming up"
 

@@ -466,6 +466,8 @@ def test_alert_expressions_fire_when_they_should(prometheus, traffic):
     assert query(prometheus, saturated)["result"], saturated
     not_ready = rules["GLFeatNotReady"].replace("== 0", "== 1")
     assert query(prometheus, not_ready)["result"]
+    restarted = rules["GLFeatInferenceProcessRestarted"].replace("> 0", ">= 0")
+    assert query(prometheus, restarted)["result"], restarted
 
 
 def _exported_names(url: str, headers: dict[str, str]) -> set[str]:

@@ -17,7 +17,7 @@ from glfeat_contract import wire
 from glfeat_service import Settings
 
 from ..data_paths import data_root
-from .conftest import WAIT_S, ServiceProcess, encode, make_image, seeded_model, serve
+from .conftest import WAIT_S, ServiceProcess, encode, make_image, metric_value, seeded_model, serve
 
 JPEG = {"content-type": "image/jpeg"}
 PNG = {"content-type": "image/png"}
@@ -100,6 +100,8 @@ def test_a_process_killed_between_images_is_replaced_before_the_next(client):
     for body in bodies:  # every image answered: the one that found the process dead went to its replacement
         assert features(client.post("/extract", content=body, headers=PNG)).keypoints.shape[0] > 0
     assert process.started == started + 1 and process.pid != old and alive(process.pid)
+    restarts = metric_value(client.get("/metrics").text, "glfeat_inference_process_restarts")
+    assert restarts == sum(p.started - 1 for p in client.app.state.runtime.processes) >= 1
 
 
 def kill_while_running(process, sent: int) -> int:
