@@ -3,8 +3,11 @@ in-thread path, a killed process replaced without losing the next image, and not
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -17,7 +20,7 @@ from glfeat_contract import wire
 from glfeat_service import Settings
 
 from ..data_paths import data_root
-from .conftest import WAIT_S, ServiceProcess, encode, make_image, metric_value, seeded_model, serve
+from .conftest import WAIT_S, ServiceProcess, encode, free_port, make_image, metric_value, seeded_model, serve
 
 JPEG = {"content-type": "image/jpeg"}
 PNG = {"content-type": "image/png"}
@@ -249,3 +252,30 @@ def test_the_processes_exit_when_the_server_is_killed(tmp_path):
     finally:
         server.proc.kill()
         server.proc.wait(WAIT_S)
+
+
+def test_a_script_without_a_main_guard_gets_a_service_that_says_it_is_not_ready(tmp_path):
+    """Spawned processes import the parent's main script: without ``if __name__ == "__main__":`` they cannot
+    start. The service then answers, and says so on ``/readyz``, instead of hanging or multiplying."""
+    port = free_port()
+    script = tmp_path / "serve.py"
+    script.write_text(
+        "import sys\nfrom glfeat_service.cli import main\n"
+        f"sys.exit(main(['--host', '127.0.0.1', '--port', '{port}', '--allow-random-weights', '--device', 'cpu']))\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    log = (tmp_path / "log").open("wb")
+    proc = subprocess.Popen([sys.executable, str(script)], env=env, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        status, deadline = None, time.monotonic() + 2 * WAIT_S
+        while time.monotonic() < deadline and not (status or "").startswith("failed"):
+            assert proc.poll() is None, (tmp_path / "log").read_text()[-2000:]
+            with contextlib.suppress(httpx.TransportError):
+                status = httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=2.0).json()["status"]
+            time.sleep(0.1)
+        assert status.startswith("failed"), status
+        assert len(inference_children(proc.pid)) <= 2  # the ones that could not start, nothing more
+    finally:
+        proc.kill()
+        proc.wait(WAIT_S)
+        log.close()
