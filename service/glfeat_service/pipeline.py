@@ -50,16 +50,23 @@ def predict(
     return [f.numpy() for f in out]
 
 
+def decode_and_prepare(
+    model: glfeat.GLFeat, data: bytes, header: tuple[str, int, int, int], config: ExtractConfig
+) -> Prepared:
+    """Encoded bytes -> pixels -> padded network input; ``header``: what ``Runtime.check_header`` returned for
+    ``data``. Raises :class:`~glfeat_service.decode.ImageError` for data the decoder refuses."""
+    kind, width, height, _ = header
+    return prepare(model, decode_pixels(data, kind, width, height), config)
+
+
 def decode_and_predict(
     model: glfeat.GLFeat, data: bytes, header: tuple[str, int, int, int], config: ExtractConfig
 ) -> tuple[Features, float] | ImageError:
-    """One encoded image on this thread: decode (``header``: what ``Runtime.check_header`` returned for ``data``),
-    prepare and extract. Returns its features and the seconds decoding and preparing took, or the
-    :class:`~glfeat_service.decode.ImageError` that refuses it."""
+    """One encoded image on this thread: :func:`decode_and_prepare`, then extract. Returns its features and the
+    seconds decoding and preparing took, or the :class:`~glfeat_service.decode.ImageError` that refuses it."""
     start = time.monotonic()
-    kind, width, height, _ = header
     try:
-        prepared = prepare(model, decode_pixels(data, kind, width, height), config)
+        prepared = decode_and_prepare(model, data, header, config)
     except ImageError as err:
         return err
     decode_s = time.monotonic() - start

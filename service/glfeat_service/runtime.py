@@ -52,7 +52,6 @@ from .decode import (
     Limits,
     check_declared_type,
     check_input_budget,
-    decode_pixels,
     network_input_pixels,
     read_header,
 )
@@ -387,8 +386,8 @@ class Runtime:
     ) -> pipeline.Prepared:
         """Worker-pool (or inference-thread) step: bytes -> pixels -> padded network input; ``header``: what
         :meth:`check_header` returned for these bytes (else it runs here)."""
-        kind, width, height, _ = header or self.check_header(data, content_type, config)
-        return pipeline.prepare(self.model, decode_pixels(data, kind, width, height), config)
+        header = header or self.check_header(data, content_type, config)
+        return pipeline.decode_and_prepare(self.model, data, header, config)
 
     def _check_scales_budget(self, pixels: int, config: ExtractConfig) -> None:
         """413 when the network inputs of an image's scales, together, exceed ``max_batch_pixels``."""

@@ -9,7 +9,7 @@ import pytest
 
 from glfeat.config import ExtractConfig
 from glfeat_contract import wire
-from glfeat_service import Settings, decode, pipeline, runtime
+from glfeat_service import Settings, decode, pipeline
 
 from .conftest import assert_same_features, encode, make_image, post_all, serve
 
@@ -17,14 +17,13 @@ from .conftest import assert_same_features, encode, make_image, post_all, serve
 def _recording_decoder(monkeypatch) -> list[str]:
     """The names of the threads that decode request images' pixels (the real decoder runs)."""
     names: list[str] = []
-    decode_pixels = runtime.decode_pixels
+    decode_pixels = pipeline.decode_pixels
 
     def recording(*args, **kwargs):
         names.append(threading.current_thread().name)
         return decode_pixels(*args, **kwargs)
 
-    monkeypatch.setattr(runtime, "decode_pixels", recording)  # the worker pool's step
-    monkeypatch.setattr(pipeline, "decode_pixels", recording)  # the inference thread's step
+    monkeypatch.setattr(pipeline, "decode_pixels", recording)  # the one decoding step, wherever it runs
     return names
 
 
