@@ -21,8 +21,16 @@ from glfeat.model import PreparedImage
 
 from .decode import ImageError, decode_pixels, prepare_image
 
+#: The warm-up image (height, width): small, since a warm-up only has to load kernels and allocate once.
+WARMUP_SIZE = (192, 256)
+
 #: One image validated, resized and on the model's device (``key``: its padded size, ``pixels``: padded pixels).
 Prepared = PreparedImage
+
+
+def warmup_image() -> np.ndarray:
+    """The random RGB image (seed 0) that warms up the server's model and each inference process."""
+    return np.random.default_rng(0).integers(0, 256, (*WARMUP_SIZE, 3), dtype=np.uint8)
 
 
 def network_input_size(width: int, height: int, resize: int | None) -> tuple[int, int]:

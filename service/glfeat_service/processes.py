@@ -232,9 +232,8 @@ def _main(conn, block_size: int, max_keypoints: int, checkpoint: dict, precision
         model.cpu_threads = threads
         dim = model.config.descriptor_dim
         keypoints_at, scores_at, _ = _layout(max_keypoints, dim)
-        rng = np.random.default_rng(0)
-        warm = rng.integers(0, 256, (192, 256, 3), dtype=np.uint8)
-        pipeline.predict(model, [pipeline.prepare(model, warm, ExtractConfig(precision=precision))], 1, 1)
+        warm = pipeline.prepare(model, pipeline.warmup_image(), ExtractConfig(precision=precision))
+        pipeline.predict(model, [warm], 1, 1)
     except Exception:
         conn.send(("failed", traceback.format_exc()))
         return

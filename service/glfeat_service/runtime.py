@@ -36,7 +36,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from starlette.requests import Request
 
@@ -63,8 +62,6 @@ from .settings import Settings
 
 log = logging.getLogger("glfeat.service")
 
-#: The warm-up image (height, width): small, since the warm-up only has to load kernels and allocate once.
-WARMUP_SIZE = (192, 256)
 #: The first part of the batcher key of :class:`EncodedImage` jobs (prepared ones have their padded size as key).
 ENCODED = "encoded"
 
@@ -305,8 +302,7 @@ class Runtime:
             for process in self.processes:  # each has loaded the model and warmed up on its own
                 await asyncio.to_thread(process.wait_ready)
             if self.settings.warmup:
-                rng = np.random.default_rng(0)
-                image = rng.integers(0, 256, (*WARMUP_SIZE, 3), dtype=np.uint8)
+                image = pipeline.warmup_image()
                 deadline = time.monotonic() + max(self.settings.request_timeout_s, 300.0)
                 prepared = await self.in_pool(pipeline.prepare, self.model, image, self.config(), deadline=deadline)
                 # a full batch, so that the batcher closes it at once instead of waiting max_delay for more; twice,
