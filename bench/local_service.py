@@ -22,6 +22,17 @@ ROOT = Path(__file__).resolve().parents[1]
 BEHAVIOUR_ENV = {"GLFEAT_ALLOW_RANDOM_WEIGHTS": "1", "GLFEAT_DEVICE": "cpu", "GLFEAT_LOG_LEVEL": "warning"}
 
 
+def with_children(pid: int) -> list[int]:
+    """``pid`` and its child processes (the service's inference processes), from Linux ``/proc``."""
+    pids = [pid]
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            with contextlib.suppress(FileNotFoundError, ProcessLookupError, ValueError):
+                if int(Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    pids.append(int(entry))
+    return pids
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

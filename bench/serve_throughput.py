@@ -43,7 +43,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import http_load  # noqa: E402
-from local_service import local_service  # noqa: E402
+from local_service import local_service, with_children  # noqa: E402
 from shared_paths import add_path_flags  # noqa: E402
 
 import glfeat  # noqa: E402
@@ -142,14 +142,8 @@ def process_cpu_seconds(pid: int | str) -> float:
 def thread_cpu_seconds(pid: int) -> dict[str, float]:
     """User + system CPU seconds so far of each thread of process ``pid`` and of its child processes (the inference
     processes), keyed ``"pid/task/tid"`` (Linux ``/proc``)."""
-    pids = [pid]
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            with contextlib.suppress(FileNotFoundError, ProcessLookupError):
-                if int(Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
-                    pids.append(int(entry))
     out = {}
-    for p in pids:
+    for p in with_children(pid):
         with contextlib.suppress(FileNotFoundError):
             for tid in os.listdir(f"/proc/{p}/task"):
                 with contextlib.suppress(FileNotFoundError):  # a thread that ended meanwhile

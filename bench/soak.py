@@ -41,6 +41,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from local_service import with_children  # noqa: E402
 from shared_paths import add_path_flags  # noqa: E402
 
 from glfeat_contract import wire  # noqa: E402
@@ -54,24 +55,13 @@ def free_port() -> int:
 
 def rss_kib(pid: int) -> int:
     """Resident KiB of process ``pid`` and its child processes (the service's inference processes)."""
-    pids = [pid] + [
-        int(entry) for entry in os.listdir("/proc")
-        if entry.isdigit() and _parent(int(entry)) == pid
-    ]  # fmt: skip
     total = 0
-    for p in pids:
+    for p in with_children(pid):
         with contextlib.suppress(FileNotFoundError):
             for line in Path(f"/proc/{p}/status").read_text().splitlines():
                 if line.startswith("VmRSS:"):
                     total += int(line.split()[1])
     return total
-
-
-def _parent(pid: int) -> int | None:
-    try:
-        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
-    except (FileNotFoundError, ProcessLookupError, ValueError):
-        return None
 
 
 def photos(data: Path, count: int) -> list[bytes]:
