@@ -39,17 +39,22 @@ def features(response) -> wire.ExtractResult:
     return wire.decode_extract(response.content, response.headers["content-type"])
 
 
+def stat(pid: int) -> list[str]:
+    """The fields of ``/proc/PID/stat`` after the command name: state, parent, ..., utime at 11, nice at 16."""
+    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+
+
 def cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    fields = stat(pid)
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def alive(pid: int) -> bool:
+    """Running, not a zombie."""
     try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
+        return stat(pid)[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
         return False
-    return Path(f"/proc/{pid}").exists() and "Z" not in Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1][:3]
 
 
 @pytest.fixture(scope="module")
@@ -153,7 +158,7 @@ def test_an_image_during_which_two_processes_die_fails_alone(client):
 
 
 def niceness(pid: int) -> int:
-    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[16])
+    return int(stat(pid)[16])
 
 
 def test_the_processes_run_at_the_inference_threads_priority_replacements_too(client):
@@ -218,11 +223,9 @@ def children(pid: int) -> list[int]:
     out = []
     for entry in os.listdir("/proc"):
         if entry.isdigit():
-            try:
-                if int(Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+            with contextlib.suppress(FileNotFoundError, ProcessLookupError):
+                if int(stat(int(entry))[1]) == pid:
                     out.append(int(entry))
-            except (FileNotFoundError, ProcessLookupError):
-                pass
     return out
 
 
